@@ -1,0 +1,1 @@
+"""The agent's Zenoh bus: key space, typed versioned messages, sessions."""

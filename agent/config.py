@@ -1,0 +1,223 @@
+"""The run config: one YAML file, parsed into frozen, typed dataclasses.
+
+`load_config(path)` returns an `AgentConfig` or raises `ConfigError` naming the key and the fix.
+Every section and field is documented beside it; `configs/sim.yaml` and `configs/real.yaml`
+are the two examples.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+from safety import SafetyLimits
+
+from .configload import ConfigError, as_dict, load_dataclass, read_yaml, require
+
+__all__ = ["AgentConfig", "ConfigError", "load_config", "as_dict", "replace"]
+
+_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _endpoint(value: str, where: str) -> None:
+    require(bool(re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/.+", value)), where,
+            f"{value!r} is not a Zenoh endpoint; write it like tcp/127.0.0.1:7447")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    # Zenoh mode of every worker's session. Peer mode on loopback is the single-host default;
+    # `client` connects to a router (see configs/zenoh/ for the multi-host layout).
+    mode: Literal["peer", "client"] = "peer"
+    # Where the supervisor's bus anchor listens; workers connect here and find each other.
+    anchor: str = "tcp/127.0.0.1:7448"
+    # Extra endpoints every worker connects to (a router on another host, say).
+    connect: tuple[str, ...] = ()
+    # Zenoh link lease: a frozen or killed worker's liveliness token disappears after this.
+    lease_ms: int = 1000
+    # A Zenoh JSON5 config file merged under these settings (TLS, access control).
+    zenoh_config: str = ""
+
+    def __post_init__(self):
+        _endpoint(self.anchor, "bus.anchor")
+        for i, ep in enumerate(self.connect):
+            _endpoint(ep, f"bus.connect[{i}]")
+        require(100 <= self.lease_ms <= 10_000, "bus.lease_ms", "must be within 100..10000 ms")
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    # The franka-node endpoint (the real node on the RT PC, or the twin).
+    endpoint: str = "tcp/127.0.0.1:7447"
+    # The `[[arm]]` name: keys are franka/<name>/*.
+    name: str = "panda"
+    # Seconds to wait for the node's first state before giving up.
+    connect_timeout_s: float = 5.0
+
+    def __post_init__(self):
+        _endpoint(self.endpoint, "arm.endpoint")
+        require(bool(_NAME.match(self.name)) and self.name not in ("node", "cam"), "arm.name",
+                f"{self.name!r} must match [A-Za-z0-9_-]+ and be neither 'node' nor 'cam'")
+        require(self.connect_timeout_s > 0, "arm.connect_timeout_s", "must be positive")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    # `twin`: rendered by the MuJoCo twin; `realsense`: a D455 through pyrealsense2.
+    driver: Literal["twin", "realsense"] = "twin"
+    # Topic name: ecot/<robot>/camera/<name>/{color,depth,info}.
+    name: str = "front"
+    width: int = 640
+    height: int = 480
+    fps: int = 15
+    # Also publish depth (z16, mm).
+    depth: bool = True
+    # Color encoding on the bus: JPEG keeps frames small for the logger and remote hosts.
+    encoding: Literal["jpeg", "rgb8"] = "jpeg"
+    jpeg_quality: int = 90
+    # RealSense only: the serial number to open ("" = the only camera present).
+    serial: str = ""
+
+    def __post_init__(self):
+        require(bool(_NAME.match(self.name)), "camera.name", "must match [A-Za-z0-9_-]+")
+        require(16 <= self.width <= 4096 and 16 <= self.height <= 4096, "camera.width/height",
+                "must be within 16..4096 px")
+        require(1 <= self.fps <= 90, "camera.fps", "must be within 1..90")
+        require(1 <= self.jpeg_quality <= 100, "camera.jpeg_quality", "must be within 1..100")
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    # Task name from the twin's registry (`ecot-agent twin tasks` lists them).
+    task: str = "pick_place_cube"
+    # Physics rate of the twin; the Cartesian controller runs at this rate.
+    physics_hz: int = 1000
+    # franka-node's state rate.
+    state_hz: int = 100
+    # Seed of the first episode; episode i uses seed + i.
+    seed: int = 0
+    # Run physics no faster than real time (the agent is real-time; tests may run faster).
+    realtime: bool = True
+
+    def __post_init__(self):
+        require(self.physics_hz >= 500, "twin.physics_hz", "must be at least 500 Hz")
+        require(10 <= self.state_hz <= 1000, "twin.state_hz", "must be within 10..1000 Hz")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    # `expert`: the twin's scripted expert (sim only); `reasoner`: the ECoT reasoning worker.
+    kind: Literal["expert", "reasoner"] = "expert"
+    # Control rate of the policy's actions (Bridge data: 5 Hz).
+    rate_hz: float = 5.0
+    # An action older than this is never applied (the executor holds instead).
+    action_ttl_s: float = 0.5
+    # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
+    model: str = "twin"
+    engine: Literal["transformers", "vllm"] = "transformers"
+    mode: str = "fast-async"
+    # Reasoner: the key in dataset_statistics.json used to un-normalise actions.
+    unnorm_key: str = ""
+    device: Literal["cpu", "cuda"] = "cpu"
+
+    def __post_init__(self):
+        require(0.5 <= self.rate_hz <= 50, "policy.rate_hz", "must be within 0.5..50 Hz")
+        require(0.05 <= self.action_ttl_s <= 2.0, "policy.action_ttl_s",
+                "must be within 0.05..2 s; a stale action must never move the arm")
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    # Control loop rate (monotonic clock); each tick sends at most one goal.
+    rate_hz: float = 50.0
+    # The client's pacing of targets toward the goal (franka_node.CartesianTargets).
+    max_velocity_mps: float = 0.25
+    max_angular_velocity_radps: float = 0.8
+    lead_m: float = 0.03
+    angular_lead_rad: float = 0.15
+    # Sim only: arm automatically when the run starts. A real arm is armed by the operator.
+    arm_on_start: bool = False
+    # Gripper: open width and grasp force.
+    gripper_open_width_m: float = 0.08
+    gripper_grasp_force_n: float = 20.0
+
+    def __post_init__(self):
+        require(5 <= self.rate_hz <= 200, "executor.rate_hz", "must be within 5..200 Hz")
+        require(0 < self.max_velocity_mps <= 0.25, "executor.max_velocity_mps",
+                "must be within (0, 0.25] m/s (ISO 10218-1 reduced speed)")
+        require(0 < self.max_angular_velocity_radps <= 2.5, "executor.max_angular_velocity_radps",
+                "must be within (0, 2.5] rad/s (Panda's rotational limit)")
+        require(0 < self.lead_m < 0.05, "executor.lead_m",
+                "must be within (0, 0.05) m: under franka-node's max_lead")
+        require(0 < self.gripper_open_width_m <= 0.08, "executor.gripper_open_width_m",
+                "must be within (0, 0.08] m (the Franka Hand)")
+
+
+@dataclass(frozen=True)
+class LoggerConfig:
+    enabled: bool = True
+    # One MCAP file per episode in this directory.
+    dir: str = "runs"
+    # MCAP chunk compression.
+    compression: Literal["none", "lz4", "zstd"] = "lz4"
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    count: int = 1
+    # An episode that has not succeeded by then ends as a failure.
+    max_duration_s: float = 60.0
+    # The instruction; empty: the twin task's own.
+    instruction: str = ""
+
+    def __post_init__(self):
+        require(self.count >= 1, "episodes.count", "must be at least 1")
+        require(self.max_duration_s > 0, "episodes.max_duration_s", "must be positive")
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    # Seconds each worker gets to report healthy (its liveliness token) after start.
+    start_timeout_s: float = 60.0
+    # Restart backoff: first delay, doubling up to the max; give up after this many restarts.
+    restart_backoff_s: float = 0.5
+    restart_backoff_max_s: float = 8.0
+    max_restarts: int = 5
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    # `sim`: the MuJoCo twin serves the arm and the camera; `real`: franka-node and a D455.
+    mode: Literal["sim", "real"] = "sim"
+    # Namespace of every key: ecot/<robot>/...
+    robot: str = "panda1"
+    bus: BusConfig = field(default_factory=BusConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    episodes: EpisodeConfig = field(default_factory=EpisodeConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    def __post_init__(self):
+        require(bool(_NAME.match(self.robot)), "robot", "must match [A-Za-z0-9_-]+")
+        if self.mode == "real":
+            require(self.camera.driver == "realsense", "camera.driver",
+                    "mode real needs the realsense driver (twin frames would be fiction)")
+            require(self.policy.kind == "reasoner", "policy.kind",
+                    "the expert reads the twin's privileged state; mode real needs `reasoner`")
+            require(not self.executor.arm_on_start, "executor.arm_on_start",
+                    "a real arm is armed by the operator (`ecot-agent arm`); set it to false")
+        else:
+            require(self.camera.driver == "twin", "camera.driver", "mode sim renders the camera: "
+                    "set it to `twin`")
+
+
+def load_config(path: str | Path) -> AgentConfig:
+    """The `AgentConfig` in the YAML file `path`; `ConfigError` with the key and the fix."""
+    return load_dataclass(AgentConfig, read_yaml(Path(path)), where=str(path))

@@ -1,0 +1,32 @@
+# Sim-twin run: the MuJoCo twin serves franka-node's protocol and renders the camera.
+mode: sim
+robot: panda1
+bus:
+  anchor: tcp/127.0.0.1:7448
+  lease_ms: 1000
+arm:
+  endpoint: tcp/127.0.0.1:7447
+  name: panda
+camera:
+  driver: twin
+  name: front
+  width: 640
+  height: 480
+  fps: 15
+twin:
+  task: pick_place_cube
+  physics_hz: 1000
+  state_hz: 100
+  seed: 0
+policy:
+  kind: expert
+  rate_hz: 5.0
+  action_ttl_s: 0.5
+executor:
+  rate_hz: 50.0
+  arm_on_start: true   # sim only; a real arm is armed by the operator
+logger:
+  dir: runs
+episodes:
+  count: 1
+  max_duration_s: 60.0
