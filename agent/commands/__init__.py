@@ -1,0 +1,1 @@
+"""Command groups of `ecot-agent`; see `agent.cli.COMMAND_MODULES`."""
