@@ -137,7 +137,11 @@ class ExecutorConfig:
     max_angular_velocity_radps: float = 0.8
     lead_m: float = 0.03
     angular_lead_rad: float = 0.15
-    # Sim only: arm automatically when the run starts. A real arm is armed by the operator.
+    # With no valid action for this long, the executor stops the session and disarms (deoxys
+    # and polymetis stop after about 1 s of silence). Raise it only for a slow reasoning mode.
+    stop_after_s: float = 1.0
+    # Sim only: the supervisor arms the executor at each episode start (it is the operator).
+    # A real arm is armed by a person with `ecot-agent arm`.
     arm_on_start: bool = False
     # Gripper: open width and grasp force.
     gripper_open_width_m: float = 0.08
@@ -149,6 +153,8 @@ class ExecutorConfig:
                 "must be within (0, 0.25] m/s (ISO 10218-1 reduced speed)")
         require(0 < self.max_angular_velocity_radps <= 2.5, "executor.max_angular_velocity_radps",
                 "must be within (0, 2.5] rad/s (Panda's rotational limit)")
+        require(0.2 <= self.stop_after_s <= 10.0, "executor.stop_after_s",
+                "must be within 0.2..10 s")
         require(0 < self.lead_m < 0.05, "executor.lead_m",
                 "must be within (0, 0.05) m: under franka-node's max_lead")
         require(0 < self.gripper_open_width_m <= 0.08, "executor.gripper_open_width_m",

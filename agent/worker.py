@@ -6,7 +6,7 @@
         while not ctx.stopping.wait(0.1):
             ...
 
-    raise SystemExit(run_worker("executor", config_path, body))
+    raise SystemExit(run_worker("executor", worker_argv(None), body))
 
 SIGTERM and SIGINT set `ctx.stopping`; the session is closed on every exit path, so the
 process never hangs on an open Zenoh session.
@@ -42,6 +42,14 @@ class WorkerContext:
         if self._token is None:
             self._token = self.bus.token(self.keys.health(self.name))
             log.info("%s: ready", self.name)
+
+
+def worker_argv(argv: list[str] | None) -> str:
+    """The config path of a worker's command line: `python -m MODULE --config FILE`."""
+    import argparse
+    parser = argparse.ArgumentParser(description="an ecot-agent worker process")
+    parser.add_argument("--config", required=True, help="the run's YAML config")
+    return parser.parse_args(argv).config
 
 
 def setup_logging(name: str, level: int = logging.INFO) -> None:

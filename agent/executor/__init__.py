@@ -1,0 +1,1 @@
+"""The real-time action executor: newest unexpired action → safety filter → franka-node."""

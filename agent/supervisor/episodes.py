@@ -1,0 +1,179 @@
+"""`EpisodeRunner`: one episode on the bus, in the supervisor process.
+
+Sequence: reset the twin (sim) → `EpisodeEvent(start)` → arm (sim: the supervisor is the
+operator; real: a person runs `ecot-agent arm`) → `Instruction` → wait for success, the time
+limit or a stop → disarm → `EpisodeEvent(end)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..bus.keys import Keys
+from ..bus.messages import Action, EpisodeEvent, ExecutorStatus, Instruction, TwinState, now_ns
+from ..bus.query import QueryError, query_json
+from ..bus.session import Bus
+from ..config import AgentConfig
+
+log = logging.getLogger("ecot.supervisor")
+
+REARM_EVERY_S = 1.0
+
+
+class EpisodeError(RuntimeError):
+    """An episode could not be run (the twin did not reset, the arm would not arm)."""
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    episode_id: str
+    task: str
+    instruction: str
+    success: bool | None
+    steps: int
+    duration_s: float
+    mcap: str
+    rearmed: int = 0
+    end_reason: str = ""
+
+    def to_json(self) -> dict:
+        return {"task": self.task, "instruction": self.instruction, "success": self.success,
+                "steps": self.steps, "duration_s": round(self.duration_s, 3), "mcap": self.mcap,
+                "episode_id": self.episode_id, "end_reason": self.end_reason}
+
+
+class EpisodeRunner:
+    def __init__(self, cfg: AgentConfig, bus: Bus, keys: Keys, run_dir: Path, health,
+                 stopping: threading.Event, on_tick=None):
+        self.cfg, self.bus, self.keys, self.run_dir = cfg, bus, keys, run_dir
+        self.health, self.stopping, self.on_tick = health, stopping, on_tick
+        self._lock = threading.Lock()
+        self._episode = ""
+        self._steps = 0
+        self._success = False
+        self._executor_state = ""
+        self._instruction_seq = 0
+        bus.subscribe(keys.action, Action, self._on_action)
+        bus.subscribe(keys.executor_status, ExecutorStatus, self._on_status)
+        if cfg.mode == "sim":
+            bus.subscribe(keys.twin_state, TwinState, self._on_twin)
+
+    # -- bus callbacks -----------------------------------------------------------------------
+
+    def _on_action(self, msg: Action, key: str) -> None:
+        with self._lock:
+            if msg.episode_id == self._episode:
+                self._steps += 1
+
+    def _on_status(self, msg: ExecutorStatus, key: str) -> None:
+        with self._lock:
+            self._executor_state = msg.state
+
+    def _on_twin(self, msg: TwinState, key: str) -> None:
+        with self._lock:
+            if msg.episode_id == self._episode and msg.success:
+                self._success = True
+
+    # -- verbs -------------------------------------------------------------------------------
+
+    def _reset_twin(self, episode_id: str, seed: int) -> tuple[str, str]:
+        body = {"episode_id": episode_id, "seed": seed, "task": self.cfg.twin.task}
+        try:
+            reply = query_json(self.bus.session, self.keys.twin_reset, body, timeout_s=10.0)
+        except QueryError as e:
+            raise EpisodeError(f"the twin did not reset: {e}") from None
+        if not reply.get("ok"):
+            raise EpisodeError(f"the twin refused the reset: {reply.get('error')}")
+        return str(reply.get("task", self.cfg.twin.task)), str(reply.get("instruction", ""))
+
+    def arm(self) -> str:
+        """'' when armed, else the reason."""
+        try:
+            reply = query_json(self.bus.session, self.keys.executor_cmd("arm"),
+                               {"confirmed": True, "source": "supervisor (sim)"}, timeout_s=15.0)
+        except QueryError as e:
+            return str(e)
+        return "" if reply.get("ok") else str(reply.get("error"))
+
+    def disarm(self, reason: str) -> None:
+        try:
+            query_json(self.bus.session, self.keys.executor_cmd("disarm"), {"reason": reason},
+                       timeout_s=15.0)
+        except QueryError as e:
+            log.warning("disarm: %s", e)
+
+    # -- one episode -------------------------------------------------------------------------
+
+    def run(self, index: int, run_id: str) -> EpisodeResult:
+        cfg = self.cfg
+        episode_id = f"{run_id}-ep{index:03d}"
+        task, instruction = cfg.twin.task, cfg.episodes.instruction
+        if cfg.mode == "sim":
+            task, twin_instruction = self._reset_twin(episode_id, cfg.twin.seed + index)
+            instruction = instruction or twin_instruction
+        if not instruction:
+            raise EpisodeError("no instruction: set episodes.instruction in the config")
+        mcap = self.run_dir / f"{episode_id}.mcap"
+        with self._lock:
+            self._episode, self._steps, self._success = episode_id, 0, False
+        _, wall = now_ns()
+        self.bus.publish(self.keys.episode, EpisodeEvent(
+            episode_id=episode_id, index=index, event="start", task=task, instruction=instruction,
+            t_wall_ns=wall, meta={"mcap": str(mcap), "mode": cfg.policy.mode if
+                                  cfg.policy.kind == "reasoner" else "expert",
+                                  "policy": cfg.policy.kind, "model": cfg.policy.model}))
+        time.sleep(0.2)  # the logger opens the file, the executor learns the episode id
+        rearmed = self._arm_for_episode()
+        self._instruction_seq += 1
+        self.bus.publish(self.keys.instruction, Instruction(
+            seq=self._instruction_seq, episode_id=episode_id, text=instruction, t_wall_ns=wall))
+        t0 = time.monotonic()
+        reason, rearmed = self._wait_episode(t0, rearmed)
+        duration = time.monotonic() - t0
+        self.disarm(f"episode {reason}")
+        with self._lock:
+            success, steps = (self._success if cfg.mode == "sim" else None), self._steps
+        _, wall = now_ns()
+        self.bus.publish(self.keys.episode, EpisodeEvent(
+            episode_id=episode_id, index=index, event="end", task=task, instruction=instruction,
+            t_wall_ns=wall, success=bool(success), duration_s=duration, steps=steps,
+            meta={"mcap": str(mcap), "end_reason": reason}))
+        return EpisodeResult(index, episode_id, task, instruction, success, steps, duration,
+                             str(mcap), rearmed, reason)
+
+    def _arm_for_episode(self) -> int:
+        if not self.cfg.executor.arm_on_start:
+            log.warning("waiting for the operator to arm: run `ecot-agent arm --config ...`")
+            return 0
+        error = self.arm()
+        if error:
+            raise EpisodeError(f"the executor would not arm: {error}")
+        return 0
+
+    def _wait_episode(self, t0: float, rearmed: int) -> tuple[str, int]:
+        limit = self.cfg.episodes.max_duration_s
+        last_arm = time.monotonic()
+        while not self.stopping.is_set():
+            now = time.monotonic()
+            with self._lock:
+                success, state, steps = self._success, self._executor_state, self._steps
+            if self.on_tick is not None:
+                self.on_tick(now - t0, steps)
+            if success:
+                return "succeeded", rearmed
+            if now - t0 > limit:
+                return "timed out", rearmed
+            if (self.cfg.executor.arm_on_start and state in ("stopped", "disarmed")
+                    and now - last_arm > REARM_EVERY_S and self.health.alive("policy")
+                    and self.health.alive("executor")):
+                last_arm = now
+                if not self.arm():
+                    rearmed += 1
+                    log.info("re-armed the executor after a stop (sim)")
+            time.sleep(0.05)
+        return "stopped by the operator", rearmed
