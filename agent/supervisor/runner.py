@@ -8,6 +8,7 @@ the workers in reverse order.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -49,8 +50,17 @@ class Supervisor:
             self._start_and_wait(p)
         self._monitor.start()
 
+    def _write_pids(self) -> None:
+        """`pids.json` in the run directory: who runs as which process, for operators and tests."""
+        pids = {p.name: {"pid": p.pid, "restarts": p.restarts, "log": str(p.log_path)}
+                for p in self.procs if p.proc is not None}
+        tmp = self.run_dir / "pids.json.tmp"
+        tmp.write_text(json.dumps(pids, indent=1))
+        tmp.replace(self.run_dir / "pids.json")
+
     def _start_and_wait(self, p: ManagedProcess) -> None:
         p.start()
+        self._write_pids()
         timeout = self.cfg.supervisor.start_timeout_s
         if not self.health.wait_alive(p.name, timeout, still_running=p.alive):
             if not p.alive():
@@ -88,6 +98,7 @@ class Supervisor:
                     p.restarts += 1
                     p.stop(0.1)  # closes the old log handle
                     p.start()
+                    self._write_pids()
                     self.events.append({"worker": p.name, "event": "restarted",
                                         "t_wall": time.time()})
             self._shutting_down.wait(0.05)
