@@ -1,0 +1,99 @@
+"""Helpers for tests that run the real agent: a config with ports of its own, the CLI as a
+subprocess, and a read-only watcher of the arm's franka-node state."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_config(tmp_path: Path, **sections) -> Path:
+    """configs/sim.yaml with fresh ports, a robot name and a run dir of the test's own."""
+    cfg = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
+    cfg["robot"] = f"t{os.getpid()}x{free_port()}"
+    cfg["bus"]["anchor"] = f"tcp/127.0.0.1:{free_port()}"
+    cfg["arm"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
+    cfg.setdefault("logger", {})["dir"] = str(tmp_path / "runs")
+    for name, values in sections.items():
+        cfg.setdefault(name, {}).update(values)
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def agent_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "agent.cli", *args]
+
+
+def run_agent(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    return subprocess.run(agent_cmd(*args), capture_output=True, text=True, timeout=timeout,
+                          env=env, cwd=ROOT)
+
+
+def start_agent(*args: str) -> subprocess.Popen:
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    return subprocess.Popen(agent_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env, cwd=ROOT)
+
+
+def run_dirs(tmp_path: Path) -> list[Path]:
+    base = tmp_path / "runs"
+    return sorted(p for p in base.iterdir() if p.is_dir()) if base.exists() else []
+
+
+def read_pids(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "pids.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+class ArmWatcher:
+    """Reads franka/<arm>/state with the real client (no lease): TCP position and speed."""
+
+    def __init__(self, endpoint: str, arm: str):
+        import franka_node
+        self.node = franka_node.Node(endpoint)
+        self.arm = self.node.arm(arm)
+        self._lock = threading.Lock()
+        self.samples: list[tuple[float, np.ndarray]] = []  # (t_node_s, position)
+        self.arm.on_state(self._on_state)
+
+    def _on_state(self, state) -> None:
+        with self._lock:
+            self.samples.append((state.t_node_ns * 1e-9, np.array(state.position)))
+
+    def speed_series(self, since_s: float = 0.0) -> list[tuple[float, float]]:
+        """(t_node_s, speed m/s) over successive states, smoothed over 3 samples."""
+        with self._lock:
+            pts = [s for s in self.samples if s[0] >= since_s]
+        out = []
+        for (t0, p0), (t1, p1) in zip(pts, pts[3:]):
+            if t1 > t0:
+                out.append((t1, float(np.linalg.norm(p1 - p0) / (t1 - t0))))
+        return out
+
+    def latest_speed(self) -> float:
+        series = self.speed_series(time.monotonic() - 0.2)
+        return series[-1][1] if series else 0.0
+
+    def close(self) -> None:
+        self.node.close()

@@ -1,0 +1,115 @@
+"""The whole agent, for real: supervisor, twin, expert, executor and logger as processes over
+Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import time
+
+import pytest
+
+from agent_harness import (ArmWatcher, read_pids, run_agent, run_dirs, start_agent,
+                           write_config)
+
+pytest.importorskip("mujoco")
+serve = pytest.importorskip("sim_twin.serve")
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def mcap_topics(path) -> dict:
+    from mcap.reader import make_reader
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, _message in make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def test_expert_episode_succeeds_and_logs(tmp_path):
+    cfg = write_config(tmp_path, episodes={"count": 1, "max_duration_s": 60.0})
+    done = run_agent("run", "--config", str(cfg), "--json")
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout)
+    assert result["success_rate"] == 1.0, result
+    episode = result["episodes"][0]
+    assert episode["success"] and episode["steps"] > 5
+    counts = mcap_topics(episode["mcap"])
+    joined = " ".join(counts)
+    for part in ("camera/front/color", "policy/action", "executor/command", "executor/status"):
+        assert part in joined, f"{part} missing from {sorted(counts)}"
+
+
+def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
+    cfg = write_config(tmp_path, episodes={"count": 1, "max_duration_s": 40.0})
+    import yaml
+    conf = yaml.safe_load(cfg.read_text())
+    proc = start_agent("run", "--config", str(cfg), "--json")
+    watcher = None
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (run_dirs(tmp_path) and
+                                                   "policy" in read_pids(run_dirs(tmp_path)[0])):
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            time.sleep(0.2)
+        run_dir = run_dirs(tmp_path)[0]
+        watcher = ArmWatcher(conf["arm"]["endpoint"], conf["arm"]["name"])
+        while time.monotonic() < deadline and watcher.latest_speed() < 0.02:
+            time.sleep(0.01)
+        assert watcher.latest_speed() >= 0.02, "the arm never moved"
+        pid = read_pids(run_dir)["policy"]["pid"]
+        t_kill = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(1.5)
+        series = watcher.speed_series(t_kill)
+        still = next((t for t, v in series if v < 0.001), None)
+        assert still is not None, f"never below 1 mm/s: {series[-5:]}"
+        assert still - t_kill < 0.5, f"held after {still - t_kill:.3f} s"
+        # ...and stays held until the worker is back.
+        assert max(v for t, v in series if t > still + 0.1) < 0.002
+        while time.monotonic() < deadline and read_pids(run_dir)["policy"]["pid"] == pid:
+            time.sleep(0.1)
+        assert read_pids(run_dir)["policy"]["restarts"] == 1
+    finally:
+        if watcher is not None:
+            watcher.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except Exception:
+            proc.kill()
+            raise
+    assert proc.returncode is not None
+
+
+def test_port_in_use_is_one_clear_line(tmp_path):
+    cfg = write_config(tmp_path)
+    import yaml
+    conf = yaml.safe_load(cfg.read_text())
+    port = int(conf["bus"]["anchor"].rsplit(":", 1)[1])
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+        s.listen()
+        done = run_agent("run", "--config", str(cfg), timeout=60)
+    assert done.returncode != 0
+    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
+    assert len(lines) == 1 and "in use" in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_twin_port_in_use_is_one_clear_line(tmp_path):
+    cfg = write_config(tmp_path)
+    import yaml
+    conf = yaml.safe_load(cfg.read_text())
+    port = int(conf["arm"]["endpoint"].rsplit(":", 1)[1])
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+        s.listen()
+        done = run_agent("run", "--config", str(cfg), timeout=120)
+    assert done.returncode != 0
+    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
+    assert len(lines) == 1 and "twin" in lines[0] and str(port) in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
