@@ -18,6 +18,7 @@ def add_commands(sub) -> None:
     p.add_argument("--mode", help="override policy.mode (reasoner)")
     p.add_argument("--episodes", type=int, help="override episodes.count")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
+    p.add_argument("--quiet", action="store_true", help="no live reasoning trace")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=_run)
 
@@ -46,7 +47,8 @@ def _run(args) -> int:
     progress = _Progress(cfg.episodes.count, cfg.episodes.max_duration_s)
     try:
         results, run_dir = run_agent(cfg, stopping=stopping, on_episode=progress.episode,
-                                     on_tick=progress.tick)
+                                     on_tick=progress.tick,
+                                     on_trace=None if args.quiet else progress.trace)
     except RunError as e:
         progress.close()
         raise CommandError(str(e), code=1) from None
@@ -79,6 +81,16 @@ class _Progress:
         self.bar.n = min(elapsed_s, self.limit_s)
         self.bar.set_postfix_str(f"{steps} actions", refresh=False)
         self.bar.refresh()
+
+    def trace(self, t) -> None:
+        """One compact line per reasoning step: subtask, move and timing."""
+        tags = {s.get("tag"): str(s.get("text", "")).strip() for s in t.steps}
+        parts = [f"{tag.lower()}: {tags[tag][:48]}" for tag in ("SUBTASK", "MOVE") if tags.get(tag)]
+        if not parts:
+            parts = [t.text.strip().replace("\n", " ")[:96]]
+        ms = (t.t_ready_mono_ns - t.t_start_mono_ns) / 1e6 if t.t_start_mono_ns else 0.0
+        self._tqdm.write(f"  step {t.seq:4d} [{t.mode}] {' | '.join(parts)} ({ms:.0f} ms)",
+                         file=sys.stderr)
 
     def episode(self, r) -> None:
         self.close()

@@ -47,7 +47,7 @@ def write_config(cfg: AgentConfig, path: Path) -> None:
 
 
 def run_agent(cfg: AgentConfig, *, stopping: threading.Event | None = None,
-              on_episode=None, on_tick=None) -> tuple[list[EpisodeResult], Path]:
+              on_episode=None, on_tick=None, on_trace=None) -> tuple[list[EpisodeResult], Path]:
     """Runs `cfg.episodes.count` episodes; returns their results and the run directory."""
     stopping = stopping or threading.Event()
     run_id, run_dir = make_run_dir(cfg)
@@ -64,7 +64,7 @@ def run_agent(cfg: AgentConfig, *, stopping: threading.Event | None = None,
         bus, keys = Bus(session), Keys(cfg.robot, cfg.camera.name)
         health = HealthTracker(session, keys)
         sup = Supervisor(cfg, config_path, run_dir, health, stopping)
-        runner = EpisodeRunner(cfg, bus, keys, run_dir, health, stopping, on_tick)
+        runner = EpisodeRunner(cfg, bus, keys, run_dir, health, stopping, on_tick, on_trace)
         try:
             sup.start_all()
             for i in range(cfg.episodes.count):

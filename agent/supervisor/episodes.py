@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..bus.keys import Keys
-from ..bus.messages import Action, EpisodeEvent, ExecutorStatus, Instruction, TwinState, now_ns
+from ..bus.messages import (Action, EpisodeEvent, ExecutorStatus, Instruction, Trace, TwinState,
+                            now_ns)
 from ..bus.query import QueryError, query_json
 from ..bus.session import Bus
 from ..config import AgentConfig
@@ -49,9 +50,10 @@ class EpisodeResult:
 
 class EpisodeRunner:
     def __init__(self, cfg: AgentConfig, bus: Bus, keys: Keys, run_dir: Path, health,
-                 stopping: threading.Event, on_tick=None):
+                 stopping: threading.Event, on_tick=None, on_trace=None):
         self.cfg, self.bus, self.keys, self.run_dir = cfg, bus, keys, run_dir
         self.health, self.stopping, self.on_tick = health, stopping, on_tick
+        self.on_trace = on_trace
         self._lock = threading.Lock()
         self._episode = ""
         self._steps = 0
@@ -60,6 +62,9 @@ class EpisodeRunner:
         self._instruction_seq = 0
         bus.subscribe(keys.action, Action, self._on_action)
         bus.subscribe(keys.executor_status, ExecutorStatus, self._on_status)
+        if on_trace is not None:
+            bus.subscribe(keys.trace, Trace, lambda m, k: on_trace(m)
+                          if m.episode_id == self._episode else None)
         if cfg.mode == "sim":
             bus.subscribe(keys.twin_state, TwinState, self._on_twin)
 
