@@ -15,7 +15,7 @@ from ..bus import messages as m
 
 @dataclass(frozen=True)
 class Route:
-    cls: type[m.Message]
+    cls: type[m.Message] | None  # None: franka-node's raw arm state (not a bus message)
     droppable: bool  # frames only: dropped oldest-first when the disk falls behind
     latched: bool = False  # re-written at the start of every file (camera calibration)
 
@@ -36,6 +36,9 @@ ROUTES: tuple[tuple[str, Route], ...] = (
 )
 
 
+ARM_STATE = Route(None, droppable=True)
+
+
 class Router:
     """`route(key)`: the Route of a key under `ecot/<robot>/`, or None (health, cmd/*)."""
 
@@ -48,7 +51,9 @@ class Router:
         if key in self._cache:
             return self._cache[key]
         found = None
-        if key.startswith(self.root):
+        if key.startswith("franka/") and key.endswith("/state") and key.count("/") == 2:
+            found = ARM_STATE
+        elif key.startswith(self.root):
             rel = key[len(self.root):]
             found = next((r for rx, r in self._compiled if rx.match(rel)), None)
         if len(self._cache) < 4096:
