@@ -1,6 +1,16 @@
-"""The safety filter between the policy and the arm: pure numpy, imports nothing of ours."""
+"""The safety layer between the policy and the arm: pure numpy, imports nothing of ours.
 
-from .filter import Clamp, FilterResult, Pose, SafetyFilter
+`Safety` is the executor's per-tick facade (ladder, e-stop, arm monitor, motion state);
+`SafetyFilter.filter` is the per-action core; `SafetyLimits` holds every number, with its source.
+"""
+
+from .facade import CommandResult, Decision, Safety
+from .filter import SafetyFilter
+from .ladder import ArmMonitor, SafetyLadder
 from .limits import SafetyLimits
+from .types import (ActionInput, ArmStateSummary, Clamp, FilterResult, MotionContext, Pose,
+                    SafetyDecisionEvent)
 
-__all__ = ["Clamp", "FilterResult", "Pose", "SafetyFilter", "SafetyLimits"]
+__all__ = ["ActionInput", "ArmMonitor", "ArmStateSummary", "Clamp", "CommandResult", "Decision",
+           "FilterResult", "MotionContext", "Pose", "Safety", "SafetyDecisionEvent",
+           "SafetyFilter", "SafetyLadder", "SafetyLimits"]

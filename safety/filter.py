@@ -1,98 +1,83 @@
 """`SafetyFilter`: turns a requested 7-DoF end-effector delta into a safe absolute target.
 
 Action layout: (dx, dy, dz) m, (droll, dpitch, dyaw) rad as a rotation vector in the base
-frame, gripper in [0, 1] with 1 open. Every change made to a request is reported as a `Clamp`
-with the requested and the sent value.
+frame, gripper in [0, 1] with 1 open. The delta is applied to the MEASURED pose, never to the last
+commanded one. Every change made to a request is reported as a `Clamp` with the requested and the
+sent value, and counted per check in `counts`.
+
+The filter is pure per call (only the counters change): the same delta, measured pose and
+`MotionContext` always give the same result, and filtering the sent delta again changes nothing.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import numpy as np
 
+from .checks import PIPELINE, Rejected, Step, ValidateAction, _t
 from .limits import SafetyLimits
-from .rotation import compose_rotvec
+from .rotation import canonical_quat, compose_rotvec
+from .types import Clamp, FilterResult, MotionContext, Pose
 
-
-@dataclass(frozen=True)
-class Pose:
-    position_m: np.ndarray  # (3,) base frame
-    quat_xyzw: np.ndarray   # (4,) unit quaternion
-
-
-@dataclass(frozen=True)
-class Clamp:
-    check: str        # which check changed the value
-    reason: str       # why, in words
-    requested: tuple  # the value before this check
-    sent: tuple       # the value after it
-
-
-@dataclass(frozen=True)
-class FilterResult:
-    ok: bool                      # False: rejected, nothing to apply (the executor holds)
-    target: Pose | None           # the safe absolute TCP target
-    gripper_open: bool | None     # the binarised gripper command
-    delta_sent: np.ndarray | None  # (7,) the delta actually applied, gripper as 0/1
-    clamps: tuple[Clamp, ...]
-    reason: str = ""              # why it was rejected
-
-
-def _t(a) -> tuple:
-    return tuple(float(x) for x in np.asarray(a).ravel())
+__all__ = ["Clamp", "FilterResult", "MotionContext", "Pose", "SafetyFilter", "measured_step"]
 
 
 class SafetyFilter:
-    """Stateless per call, except for counters: `counts[check]` clamps so far."""
+    """The checks of `checks.PIPELINE`, in order; `counts[check]`: clamps and rejections so far."""
 
     def __init__(self, limits: SafetyLimits):
         self.limits = limits
-        self.counts: dict[str, int] = {}
+        self.checks = tuple(cls(limits) for cls in PIPELINE)
+        self._validate: ValidateAction = self.checks[0]
+        self.rejections: dict[str, int] = {}
 
-    def _count(self, check: str) -> None:
-        self.counts[check] = self.counts.get(check, 0) + 1
+    @property
+    def counts(self) -> dict[str, int]:
+        out = {c.name: c.count for c in self.checks if c.count}
+        for name, n in self.rejections.items():
+            out[f"{name}.rejected"] = n
+        return out
 
-    def filter(self, delta, measured: Pose) -> FilterResult:
-        """The safe target for `delta` (7,) applied to the `measured` pose."""
-        raw = np.asarray(delta, dtype=float) if _is_numeric(delta) else None
-        if raw is None or raw.shape != (7,):
-            self._count("validate")
-            shape = None if raw is None else raw.shape
-            return FilterResult(False, None, None, None, (), f"action shape {shape}, expected (7,)")
-        if not np.all(np.isfinite(raw)):
-            self._count("validate")
-            return FilterResult(False, None, None, None, (), "action has non-finite values")
-        lim, clamps = self.limits, []
-        d = raw.copy()
-        norm = float(np.linalg.norm(d[:3]))
-        if norm > lim.max_step_translation_m:
-            before = d[:3].copy()
-            d[:3] *= lim.max_step_translation_m / norm
-            clamps.append(Clamp("step_translation", f"{norm:.4f} m > {lim.max_step_translation_m} m",
-                                _t(before), _t(d[:3])))
-        angle = float(np.linalg.norm(d[3:6]))
-        if angle > lim.max_step_rotation_rad:
-            before = d[3:6].copy()
-            d[3:6] *= lim.max_step_rotation_rad / angle
-            clamps.append(Clamp("step_rotation", f"{angle:.4f} rad > {lim.max_step_rotation_rad} rad",
-                                _t(before), _t(d[3:6])))
-        target = np.asarray(measured.position_m, dtype=float) + d[:3]
-        boxed = np.clip(target, lim.workspace_min_m, lim.workspace_max_m)
-        if not np.array_equal(boxed, target):
-            clamps.append(Clamp("workspace", "target outside the workspace box", _t(target), _t(boxed)))
-            d[:3] = boxed - np.asarray(measured.position_m, dtype=float)
-        gripper_open = bool(d[6] > lim.gripper_open_threshold)
-        d[6] = 1.0 if gripper_open else 0.0
-        for c in clamps:
-            self._count(c.check)
-        quat = compose_rotvec(np.asarray(measured.quat_xyzw, dtype=float), d[3:6])
-        return FilterResult(True, Pose(boxed, quat), gripper_open, d, tuple(clamps))
+    def filter(self, delta, measured: Pose, motion: MotionContext | None = None) -> FilterResult:
+        """The safe target for `delta` (7,) applied to the `measured` pose. `motion`: the time the
+        step is meant to take and the motion before it (default: at rest, 0.2 s)."""
+        motion = motion or MotionContext()
+        try:
+            step = measured_step(measured, motion)
+            d = self._validate.read(delta)
+        except Rejected as e:
+            return self._reject(e, ())
+        requested = _t(d)
+        clamps: list[Clamp] = []
+        try:
+            for check in self.checks:
+                d = check.apply(d, step, clamps)
+        except Rejected as e:
+            return self._reject(e, requested)
+        target = Pose(step.position_m + d[:3], compose_rotvec(step.quat_xyzw, d[3:6]))
+        return FilterResult(True, target, bool(d[6] > 0.5), d, tuple(clamps), requested=requested)
+
+    def _reject(self, e: Rejected, requested: tuple) -> FilterResult:
+        self.rejections[e.check] = self.rejections.get(e.check, 0) + 1
+        return FilterResult(False, None, None, None, (), e.reason, e.check, requested)
 
 
-def _is_numeric(value) -> bool:
+def measured_step(measured: Pose, motion: MotionContext) -> Step:
+    """The checked inputs of one filter call; `Rejected` if the measured pose or the motion
+    context cannot be trusted (non-finite, not a unit quaternion, negative time)."""
     try:
-        np.asarray(value, dtype=float)
-        return True
-    except (TypeError, ValueError):
-        return False
+        p = np.asarray(measured.position_m, dtype=float)
+        q = np.asarray(measured.quat_xyzw, dtype=float)
+    except (AttributeError, TypeError, ValueError):
+        raise Rejected("measured", f"measured pose is not a pose: {measured!r}") from None
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise Rejected("measured", f"measured position {p.tolist()} is not 3 finite numbers")
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1) > 0.01:
+        raise Rejected("measured", f"measured quaternion {q.tolist()} is not a unit quaternion")
+    dt = motion.dt_s
+    vel = np.r_[np.asarray(motion.velocity_mps, float), np.asarray(motion.angular_velocity_radps, float)]
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0) or vel.shape != (6,) \
+            or not np.all(np.isfinite(vel)):
+        raise Rejected("context", f"motion context is not usable: {motion!r}")
+    return Step(p, canonical_quat(q), motion)
