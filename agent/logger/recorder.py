@@ -130,6 +130,7 @@ class Recorder:
                 self._warn(f"end of episode {ev.episode_id} while recording {ep.id}; ending it")
             ep.outcome = {"event": "end", "success": ev.success, "duration_s": ev.duration_s,
                           "steps": ev.steps, "episode_id": ev.episode_id,
+                          "end_reason": str(ev.meta.get("end_reason", "")),
                           "meta": json.dumps(ev.meta, default=str)}
             ep.drain_until = self.clock() + self.s.drain_s
             self.ended.add(ev.episode_id)
@@ -243,8 +244,10 @@ class Recorder:
 
     def _write_stats(self) -> None:
         frames, others = self.depth()
-        drops = self.drops()
-        c = self.episode.counters
+        ep = self.episode
+        drops = {k: v - ep.drops_at_open.get(k, 0) for k, v in self.drops().items()
+                 if v - ep.drops_at_open.get(k, 0) > 0}
+        c = ep.counters
         body = {"queue_frames": frames, "queue_messages": others, "drops": drops,
                 "dropped_total": sum(drops.values()), "written": sum(c.written.values()),
                 "malformed_total": sum(c.malformed.values()),

@@ -69,17 +69,18 @@ class SyntheticRun:
         return self.keys.camera("color"), self.last_frame
 
     def action_and_trace(self):
-        """The action for the newest frame, with its trace; stamps as if inference just ran."""
+        """The action for the newest frame, with its trace: captured 5 ms before reasoning
+    started, ready `infer_ms` later, now."""
         f = self.last_frame or self.frame()[1]
         self.action_seq += 1
-        mono, wall = m.now_ns()
-        start = f.t_capture_mono_ns + 5_000_000
-        ready = max(mono, start + int(self.infer_ms * 1e6))
+        ready, wall = m.now_ns()  # as if inference just finished on a frame 5 ms older
+        start = ready - int(self.infer_ms * 1e6)
+        capture = start - 5_000_000
         k = self.action_seq
         delta = (0.01 * math.sin(k / 5), 0.01 * math.cos(k / 5), -0.002, 0.0, 0.0, 0.01, 1.0)
         action = m.Action(seq=k, episode_id=self.episode_id, frame_seq=f.seq, delta=delta,
-                          t_capture_mono_ns=f.t_capture_mono_ns,
-                          t_capture_wall_ns=f.t_capture_wall_ns, t_start_mono_ns=start,
+                          t_capture_mono_ns=capture,
+                          t_capture_wall_ns=wall - (ready - capture), t_start_mono_ns=start,
                           t_ready_mono_ns=ready, t_ready_wall_ns=wall, ttl_s=0.5,
                           source="synthetic", infer_ms=self.infer_ms)
         steps = tuple({"tag": tag, "text": f"{tag.lower()} step {k // 5 if i < 4 else k}",
