@@ -33,8 +33,8 @@ BOWL_RADIUS_M = 0.075
 BOWL_WALL_HEIGHT_M = 0.04
 CAMERA_NAME = "front"
 CAMERA_FOVY_DEG = 65.0
-CAMERA_POS_M = (1.25, 0.0, 0.70)
-CAMERA_LOOK_AT_M = (0.50, 0.0, 0.02)
+CAMERA_POS_M = (1.20, 0.0, 0.75)
+CAMERA_LOOK_AT_M = (0.45, 0.0, 0.22)
 CUBES = {"red_cube": "0.85 0.10 0.10 1", "green_cube": "0.15 0.70 0.20 1",
          "blue_cube": "0.15 0.30 0.85 1"}
 

@@ -1,0 +1,460 @@
+"""One arm's state machine, as franka-node runs it, over the twin instead of a robot.
+
+    Idle ─acquire─▶ Acquired ─enable─▶ Active ─stop | watchdog | lease lost─▶ Stopping ─▶ Idle
+                       │ home ▶ Homing ─arrived | stop | timeout─▶ Stopping ─▶ Acquired
+
+Events come from the transport (`node.py`) through `ArmMachine.post`; the arm thread drains
+them: commands and lease events in arrival order, then the newest target of the drain (older
+ones count as `dropped`). No Zenoh here: publishing goes through the callables it is given.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import wire
+from .guard import Guard, GuardOptions, from_the_commander
+from .sim import READY_Q_RAD, TwinSim
+
+log = logging.getLogger("sim_twin.node")
+
+HOME_TOLERANCE_RAD, HOME_SETTLE_TICKS, HOME_TIMEOUT_S = 0.02, 10, 60.0
+HOME_SPEED_RANGE = (0.05, 0.5)
+REST_JOINT_VELOCITY_RADPS = 0.01
+SETTLE_MAX_S, SETTLE_MIN_S = 1.0, 0.05
+GRIPPER_STATE_HZ = 20
+MAX_TARGETS_IN_FLIGHT = 64
+IDLE, ACQUIRED, ACTIVE, STOPPING, FAULTED, HOMING = range(6)
+Reply = Callable[[bytes], None]
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """The `[[arm]]` settings the twin mirrors (franka-node's defaults)."""
+    name: str = "panda"
+    state_hz: int = 100
+    hold_after_ms: int = 200
+    stop_after_ms: int = 2000
+    joint_budget_fraction: float = 0.2
+    guard: GuardOptions = field(default_factory=GuardOptions)
+
+
+@dataclass
+class Counts:
+    accepted: int = 0
+    refused: int = 0
+    dropped: int = 0
+
+
+class ArmMachine:
+    def __init__(self, params: ArmParams, sim: TwinSim):
+        self.params, self.sim = params, sim
+        self.attach(lambda b: None, lambda b: None, lambda s: None)
+        self._queue: queue.Queue = queue.Queue()
+        self._in_flight, self._in_flight_lock = 0, threading.Lock()
+        self.phase, self.holder, self.alive = IDLE, 0, set()
+        self.guard: Guard | None = None
+        self.counts, self.channel_dropped, self.decode_failures = Counts(), 0, 0
+        self.holding, self.accepted_seq = False, (0, 0)
+        self.last_accept_ns = self.last_target_ns = time.monotonic_ns()
+        self._homing: dict | None = None
+        self._gripper_seq: dict[int, int] = {}
+        self._gripper_homing = False
+        self._ticks, self.episode, self._episode_live = 0, None, None
+        self.status_snapshot: dict = {}
+
+    # -- the transport's side --------------------------------------------------------------
+
+    def attach(self, publish_state: Callable[[bytes], None], publish_gripper: Callable[[bytes], None],
+               publish_episode: Callable[[str], None]) -> None:
+        """Where `state`, `gripper/state` and `episode` samples go; before `run`."""
+        self._publish_state, self._publish_gripper = publish_state, publish_gripper
+        self._publish_episode = publish_episode
+
+    def post(self, *event) -> None:
+        if event[0] == "target":
+            with self._in_flight_lock:
+                if self._in_flight >= MAX_TARGETS_IN_FLIGHT:
+                    self.channel_dropped += 1
+                    return
+                self._in_flight += 1
+        self._queue.put(event)
+
+    # -- the arm thread --------------------------------------------------------------------
+
+    def run(self, stopping: threading.Event) -> None:
+        period_ns = int(1e9 / self.params.state_hz)
+        next_tick = time.monotonic_ns()
+        while not stopping.is_set():
+            now = time.monotonic_ns()
+            if now >= next_tick:
+                self.tick()
+                next_tick = max(next_tick + period_ns, now)
+                continue
+            try:
+                event = self._queue.get(timeout=(next_tick - now) * 1e-9)
+            except queue.Empty:
+                continue
+            self._batch(event)
+        self._end_session("shutdown", "shutting down")
+        while not self._queue.empty():
+            event = self._queue.get_nowait()
+            if event[0] == "cmd":
+                event[3](wire.reply("shutting down"))
+
+    def _batch(self, first) -> None:
+        newest, newest_width, event = None, None, first
+        while True:
+            kind = event[0]
+            if kind == "target":
+                with self._in_flight_lock:
+                    self._in_flight -= 1
+                if newest is not None:
+                    self.counts.dropped += 1
+                newest = event
+            elif kind == "gripper" and event[1].kind == wire.GRIPPER_WIDTH:
+                if newest_width is not None:
+                    self.counts.dropped += 1
+                newest_width = event[1]
+            elif kind == "gripper":
+                if newest_width is not None:
+                    self._gripper_target(newest_width)
+                    newest_width = None
+                self._gripper_target(event[1])
+            else:
+                self._handle(event)
+            try:
+                event = self._queue.get_nowait()
+            except queue.Empty:
+                break
+        if newest_width is not None:
+            self._gripper_target(newest_width)
+        if newest is not None:
+            self._target(newest[1], newest[2])
+
+    def _handle(self, event) -> None:
+        kind = event[0]
+        if kind == "cmd":
+            self._command(*event[1:])
+        elif kind == "lease_alive":
+            self.alive.add(event[1])
+        elif kind == "lease_lost":
+            self._lease_lost(event[1])
+        elif kind == "reset":
+            event[1]()  # runs in this thread, between ticks: the guard is reseeded in step
+            if self.guard is not None and self.guard.kind == wire.KIND_CARTESIAN:
+                self.guard.reseed(self.sim.reading().pose)
+            event[2]()
+
+    # -- targets ---------------------------------------------------------------------------
+
+    def _target(self, msg: wire.TargetMsg, received_ns: int) -> None:
+        if self.phase == HOMING:
+            return self._refuse(msg, "homing")
+        if self.phase != ACTIVE or self.guard is None:
+            return self._refuse(msg, "not active")
+        cartesian = self.guard.kind == wire.KIND_CARTESIAN
+        measured = self._measured_pose if cartesian else None
+        reason = self.guard.check(msg, received_ns, measured)
+        if reason is None:
+            self.sim.set_target(msg.data)
+            self.counts.accepted += 1
+            self.accepted_seq = (msg.seq, msg.t_send_ns)
+            self.last_accept_ns = self.last_target_ns = time.monotonic_ns()
+            if self.holding:
+                self.holding = False
+                log.info("arm %s: targets resumed", self.params.name)
+            return None
+        if from_the_commander(reason):
+            self.last_target_ns = time.monotonic_ns()
+        return self._refuse(msg, reason)
+
+    def _refuse(self, msg, reason: str) -> None:
+        self.counts.refused += 1
+        log.debug("arm %s: target seq %d from %d refused: %s", self.params.name, msg.seq,
+                  msg.client_id, reason)
+
+    def _gripper_target(self, msg: wire.GripperMsg) -> None:
+        reason = self._gripper_reason(msg)
+        if reason is not None:
+            self.counts.refused += 1
+            log.debug("arm %s: gripper seq %d from %d refused: %s", self.params.name, msg.seq,
+                      msg.client_id, reason)
+            return
+        self._gripper_seq[msg.client_id] = msg.seq
+        if msg.kind == wire.GRIPPER_WIDTH:
+            self.sim.gripper_width(msg.width)
+        else:
+            self.sim.gripper_grasp(msg.width, msg.force)
+
+    def _gripper_reason(self, msg: wire.GripperMsg) -> str | None:
+        if msg.kind not in (wire.GRIPPER_WIDTH, wire.GRIPPER_GRASP):
+            return f"unsupported gripper kind {msg.kind}"
+        if msg.client_id == 0 or msg.client_id != self.holder:
+            return f"client {msg.client_id} is not the holder"
+        last = self._gripper_seq.get(msg.client_id, 0)
+        if msg.seq <= last:
+            return f"seq {msg.seq} not after {last}"
+        max_width = self.sim.gripper.state().max_width_m
+        if not (np.isfinite(msg.width) and 0.0 <= msg.width <= max_width):
+            return f"width {msg.width} outside 0..={max_width}"
+        if msg.kind == wire.GRIPPER_GRASP and not (np.isfinite(msg.force) and msg.force >= 0):
+            return f"force {msg.force} must be finite and non-negative"
+        return None
+
+    # -- verbs -----------------------------------------------------------------------------
+
+    def _command(self, verb: str, payload: bytes, reply: Reply) -> None:
+        try:
+            request = wire.decode_request(payload)
+        except wire.WireError as e:
+            return reply(wire.reply(str(e)))
+        if verb == "home":
+            error = self._start_home(request, reply)
+            if error is None:
+                return None  # answered when the home ends
+        elif verb == "gripper_home":
+            error = self._gripper_home(request.client_id, reply)
+            if error is None:
+                return None
+        else:
+            handler = {"acquire": self._acquire, "release": self._release,
+                       "enable": self._enable, "stop": self._stop_verb,
+                       "recover": self._recover, "gripper_stop": self._gripper_stop}[verb]
+            error = handler(request)
+        log.debug("arm %s: %s from %d: %s", self.params.name, verb, request.client_id,
+                  error or "ok")
+        return reply(wire.reply(error))
+
+    def _not_allowed(self) -> str:
+        return f"not allowed in {wire.PHASES[self.phase]}"
+
+    def _acquire(self, r: wire.CmdRequest) -> str | None:
+        if r.client_id not in self.alive:
+            return "no lease"
+        if self.holder not in (0, r.client_id):
+            return f"held by {self.holder}"
+        if self.phase == IDLE:
+            self.holder = r.client_id
+            self._transition(ACQUIRED, f"acquired by {r.client_id}")
+            return None
+        return None if self.phase == ACQUIRED else self._not_allowed()
+
+    def _release(self, r: wire.CmdRequest) -> str | None:
+        if self.holder != r.client_id:
+            return f"client {r.client_id} is not the holder"
+        if self.phase in (ACTIVE, HOMING):
+            return self._not_allowed()
+        self.holder = 0
+        if self.phase == ACQUIRED:
+            self._transition(IDLE, "released")
+        return None
+
+    def _enable(self, r: wire.CmdRequest) -> str | None:
+        if self.holder != r.client_id:
+            return f"client {r.client_id} is not the holder"
+        if self.phase not in (IDLE, ACQUIRED):
+            return self._not_allowed()
+        if r.mode == "joints":
+            start = self.sim.start_joints(self.params.joint_budget_fraction)
+            kind = wire.KIND_JOINTS
+        else:
+            start, kind = self.sim.start_cartesian(), wire.KIND_CARTESIAN
+        self._begin(kind, start, r.client_id, r.episode)
+        self._transition(ACTIVE, f"enabled, {wire.KIND_NAMES[kind]}")
+        return None
+
+    def _start_home(self, r: wire.CmdRequest, reply: Reply) -> str | None:
+        if self.holder != r.client_id:
+            return f"client {r.client_id} is not the holder"
+        if self.phase != ACQUIRED:
+            return self._not_allowed()
+        speed = 0.2 if r.speed is None else r.speed
+        if not np.isfinite(speed):
+            return "speed must be finite"
+        speed = float(np.clip(speed, *HOME_SPEED_RANGE))
+        self.sim.start_joints(speed)
+        self.sim.set_target(READY_Q_RAD)
+        self._begin(wire.KIND_JOINTS, READY_Q_RAD, r.client_id, r.episode)
+        self._homing = {"reply": reply, "started_ns": time.monotonic_ns(), "within": 0}
+        self._transition(HOMING, f"home at {speed:.2f} of the limits")
+        return None
+
+    def _begin(self, kind: int, start, client: int, episode: str | None) -> None:
+        self.guard = Guard(self.params.guard, kind, start)
+        self.guard.set_holder(client, time.monotonic_ns())
+        self.counts, self.accepted_seq, self.holding = Counts(), (0, 0), False
+        self.channel_dropped = 0
+        self.last_accept_ns = self.last_target_ns = time.monotonic_ns()
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        self.episode = episode or f"{self.params.name}-{stamp}"
+        self._episode_live = self.episode
+        self._episode_sample("start")
+
+    def _episode_sample(self, phase: str) -> None:
+        self._publish_episode(wire_json({"arm": self.params.name, "recording_id": self._episode_live,
+                                         "file": None, "t_node_ns": time.monotonic_ns(),
+                                         "phase": phase}))
+
+    def _stop_verb(self, r: wire.CmdRequest) -> str | None:
+        if self.phase not in (ACTIVE, HOMING):
+            return self._not_allowed()
+        return self._end_session("stop command", "home stopped")
+
+    def _end_session(self, why: str, home_outcome: str | None) -> str | None:
+        if self.phase == ACTIVE:
+            return self._stop_to(why, IDLE)
+        if self.phase == HOMING:
+            return self._finish_home(why, home_outcome)
+        return None
+
+    def _finish_home(self, why: str, outcome: str | None) -> str | None:
+        homing, self._homing = self._homing, None
+        self._stop_to(why, ACQUIRED)
+        if homing is not None:
+            homing["reply"](wire.reply(outcome))
+        return None
+
+    def _stop_to(self, why: str, landing: int) -> None:
+        """The library's stop: decelerate, settle (state publishing pauses), land."""
+        self._transition(STOPPING, why)
+        self.publish_state()
+        self.sim.end_session()
+        started = time.monotonic()
+        while time.monotonic() - started < SETTLE_MAX_S:
+            time.sleep(0.01)
+            if time.monotonic() - started >= SETTLE_MIN_S and self.sim.speed() < 0.05:
+                break
+        self.guard, self.holding = None, False
+        if self._episode_live is not None:
+            self._episode_sample("end")
+            self._episode_live = None
+        self._transition(landing, "stopped")
+
+    def _recover(self, r: wire.CmdRequest) -> str | None:
+        if self.phase in (ACTIVE, HOMING):
+            return self._not_allowed()
+        self._transition(IDLE, "recovered")
+        return None
+
+    def _gripper_stop(self, r: wire.CmdRequest) -> str | None:
+        self.sim.gripper_stop()
+        return None
+
+    def _gripper_home(self, client: int, reply: Reply) -> str | None:
+        if client == 0 or client != self.holder:
+            return f"client {client} is not the holder"
+        if self._gripper_homing:
+            return "gripper homing"
+        self._gripper_homing = True
+
+        def home():
+            self.sim.gripper_width(self.sim.gripper.state().max_width_m)
+            deadline = time.monotonic() + 30.0
+            while self.sim.gripper.state().moving and time.monotonic() < deadline:
+                time.sleep(0.02)
+            self._gripper_homing = False
+            reply(wire.reply(None))
+
+        threading.Thread(target=home, name="gripper-home", daemon=True).start()
+        return None
+
+    def _lease_lost(self, client: int) -> None:
+        self.alive.discard(client)
+        if client != self.holder:
+            return
+        self._end_session("lease lost", "lease lost")
+        self.holder = 0
+        if self.phase == ACQUIRED:
+            self._transition(IDLE, "lease lost")
+        log.info("arm %s: lease of %d lost", self.params.name, client)
+
+    def _transition(self, to: int, why: str) -> None:
+        if to != self.phase:
+            log.info("arm %s: %s -> %s (%s)", self.params.name, wire.PHASES[self.phase],
+                     wire.PHASES[to], why)
+        self.phase = to
+
+    # -- ticks -----------------------------------------------------------------------------
+
+    def tick(self) -> None:
+        self._reading = self.sim.reading()
+        self._measured_pose = self._reading.pose
+        if self.phase == ACTIVE:
+            self._watchdog()
+        elif self.phase == HOMING:
+            self._tick_homing()
+        self.publish_state()
+        self._ticks += 1
+        if self._ticks >= max(1, self.params.state_hz // GRIPPER_STATE_HZ):
+            self._ticks = 0
+            self._publish_gripper_state()
+
+    def _watchdog(self) -> None:
+        now = time.monotonic_ns()
+        if now - self.last_target_ns >= self.params.stop_after_ms * 1_000_000:
+            self._stop_to("no target within stop_after", IDLE)
+        elif not self.holding and now - self.last_accept_ns >= self.params.hold_after_ms * 1e6:
+            self.holding = True
+            log.info("arm %s: holding (no target accepted within hold_after)", self.params.name)
+
+    def _tick_homing(self) -> None:
+        r, homing = self._reading, self._homing
+        within = bool(np.all(np.abs(r.q_rad - READY_Q_RAD) <= HOME_TOLERANCE_RAD))
+        at_rest = bool(np.all(np.abs(r.dq_radps) < REST_JOINT_VELOCITY_RADPS))
+        homing["within"] = homing["within"] + 1 if within else 0
+        if within and (at_rest or homing["within"] >= HOME_SETTLE_TICKS):
+            self._finish_home("homed", None)
+        elif time.monotonic_ns() - homing["started_ns"] >= HOME_TIMEOUT_S * 1e9:
+            self._finish_home("home timed out", "home timed out")
+
+    def publish_state(self) -> None:
+        r = getattr(self, "_reading", None) or self.sim.reading()
+        in_session = self.phase in (ACTIVE, HOMING, STOPPING) and self.guard is not None
+        flags = (wire.FLAG_HOLDING if self.holding and self.phase == ACTIVE else 0) | (
+            wire.FLAG_JOINTS if in_session and self.guard.kind == wire.KIND_JOINTS else 0)
+        moving = self.phase in (ACTIVE, HOMING)
+        c = self.counts
+        self._publish_state(wire.encode_state(wire.StateFields(
+            phase=self.phase, robot_mode=wire.ROBOT_MODE_MOVE if moving else wire.ROBOT_MODE_IDLE,
+            has_errors=False, flags=flags, client_id=self.holder,
+            seq_accepted=self.accepted_seq[0], t_send_ns_accepted=self.accepted_seq[1],
+            t_node_ns=time.monotonic_ns(), robot_time_ms=int(r.time_s * 1000),
+            success_rate=1.0 if moving else 0.0, q=r.q_rad, dq=r.dq_radps, tau_ext=r.tau_ext_nm,
+            o_t_ee=r.o_t_ee, o_f_ext_k=r.f_ext, target=r.target if in_session else r.pose,
+            accepted=c.accepted, refused=c.refused, dropped=c.dropped + self.channel_dropped)))
+        self._snapshot_status(r)
+
+    def _publish_gripper_state(self) -> None:
+        g = self._reading.gripper
+        flags = (wire.GRIPPER_CALIBRATED if g.calibrated else 0) | (
+            wire.GRIPPER_GRASPED if g.grasped else 0) | (wire.GRIPPER_MOVING if g.moving else 0)
+        self._publish_gripper(wire.encode_gripper_state(
+            flags, self.holder, time.monotonic_ns(), g.width_m, g.commanded_m, g.max_width_m))
+
+    def _snapshot_status(self, r) -> None:
+        """What the 1 Hz status reads (a dict swapped whole, so a reader never sees a mix)."""
+        g, c = r.gripper, self.counts
+        mode = None
+        if self.guard is not None and self.phase in (ACTIVE, HOMING, STOPPING):
+            mode = wire.KIND_NAMES[self.guard.kind]
+        self.status_snapshot = {
+            "name": self.params.name, "phase": wire.PHASES[self.phase], "holder": self.holder,
+            "mode": mode, "accepted": c.accepted, "refused": c.refused,
+            "dropped": c.dropped + self.channel_dropped, "decode_failures": self.decode_failures,
+            "success_rate": 1.0 if self.phase in (ACTIVE, HOMING) else 0.0, "recording": None,
+            "episode": self.episode,
+            "gripper": {"width": round(g.width_m, 6), "calibrated": g.calibrated,
+                        "grasped": g.grasped, "fault": g.fault}}
+
+
+def wire_json(body: dict) -> str:
+    import json
+    return json.dumps(body, separators=(",", ":"))
