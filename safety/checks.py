@@ -185,14 +185,14 @@ class Speed(Check):
 
     def apply(self, d, step, out):
         dt = step.motion.dt_s
-        for part, cap, unit in ((slice(0, 3), self.limits.max_speed_mps * dt, "m"),
-                                (slice(3, 6), self.limits.max_angular_speed_radps * dt, "rad")):
-            v = d[part]
+        for part, rate, unit in ((slice(0, 3), self.limits.max_speed_mps, "m"),
+                                 (slice(3, 6), self.limits.max_angular_speed_radps, "rad")):
+            v, cap = d[part], rate * dt
             n = float(np.linalg.norm(v))
             if n > cap + TOL:
                 d = d.copy()
                 d[part] = v * (cap / n)
-                self.clamp(out, f"{n:.4g} {unit} in {dt:.3f} s > {cap / dt:.4g} {unit}/s",
+                self.clamp(out, f"{n:.4g} {unit} in {dt:.3f} s: over {rate:g} {unit}/s",
                            v, d[part])
         return d
 
