@@ -188,6 +188,7 @@ class Recorder:
         now = self.drops()
         drops = {k: v - ep.drops_at_open.get(k, 0) for k, v in now.items()
                  if v - ep.drops_at_open.get(k, 0) > 0}
+        f.flush()  # the messages first: a file that has its outcome has all its messages
         f.metadata("outcome", outcome)
         c = ep.counters
         f.metadata("logger", {

@@ -1,0 +1,147 @@
+"""`ecot-agent review` on recordings written by the real recorder: the summary's numbers, the
+JSON keys, the plot, the video, compare, and recover on a file cut short by hand."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import foxglove.messages as fg
+import pytest
+
+from agent.bus.keys import Keys
+from agent.logger.queue import DropQueue
+from agent.logger.recorder import Recorder
+from agent.logger.settings import LoggerSettings
+from agent.logger.synthetic import SyntheticRun
+from agent.review import cli
+from agent.review.protowire import compressed_image
+from agent.review.reader import is_indexed
+
+KEYS = Keys("panda1")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int = 40) -> Path:
+    q = DropQueue()
+    rec = Recorder(LoggerSettings(dir=str(tmp_path), drain_s=0.0, chunk_bytes=64_000), KEYS.root, {"robot": "panda1"},
+                   drops=q.drops_snapshot, depth=q.depth)
+    run = SyntheticRun(KEYS, episode_id=name, infer_ms=infer_ms, width=320, height=240)
+
+    def send(key, msg):
+        q.push(key, msg.encode(), key.endswith("/color"))
+        while (item := q.pop(0)) is not None:
+            rec.handle(item)
+
+    send(*run.camera_info())
+    send(*run.episode("start", mcap=str(tmp_path / f"{name}.mcap")))
+    for i in range(steps):
+        send(*run.frame())
+        if i % 2 == 0:
+            a, t = run.action_and_trace()
+            send(*a)
+            send(*t)
+            time.sleep(0.002)
+        send(*run.command(clamp=i % 8 == 0))
+        send(*run.status())
+        if i % 10 == 5:
+            send(*run.safety("clamp" if i < 30 else "workspace"))
+    send(*run.episode("end", success=True))
+    rec.tick()
+    return Path(rec.files_closed[0])
+
+
+def review(*argv: str, capsys) -> tuple[int, str]:
+    parser = argparse.ArgumentParser()
+    cli.add_commands(parser.add_subparsers())
+    args = parser.parse_args(["review", *argv])
+    code = args.func(args)
+    return code, capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    return record(tmp_path_factory.mktemp("rec"))
+
+
+def test_summary_json_has_counts_latency_reasoning_and_safety(recording, capsys):
+    code, out = review(str(recording), "--json", capsys=capsys)
+    s = json.loads(out)
+    assert code == 0
+    assert s["topics"]["/ecot/panda1/camera/front/color"] == 40
+    assert s["topics"]["/ecot/panda1/policy/trace"] == 20
+    lat = s["latency_ms"]
+    assert set(lat) == {"capture_to_start", "reasoning", "ready_to_sent", "capture_to_sent"}
+    assert lat["capture_to_start"]["p50"] == pytest.approx(5.0, abs=0.01)
+    assert lat["reasoning"]["p95"] == pytest.approx(40.0, abs=0.01)
+    assert 0 <= lat["ready_to_sent"]["p99"] < 50
+    assert {"p50", "p95", "p99"} <= set(lat["capture_to_sent"])
+    assert s["safety_events"] == {"clamp": 3, "workspace": 1}
+    assert s["clamps"] == {"max_step": 5}
+    r = s["reasoning"]
+    assert r["modes"] == {"fast": 20} and r["tokens_per_step"]["p50"] == 108
+    assert r["prefix_cache_hit_rate"] == pytest.approx(9 * 280 / sum(300 + 12 * i
+                                                                      for i in range(9)), abs=1e-3)
+    assert s["episodes"][0]["outcome"] == "success" and s["dropped_total"] == 0
+
+
+def test_text_summary_plot_and_video(recording, tmp_path, capsys):
+    png, mp4 = tmp_path / "r.png", tmp_path / "r.mp4"
+    code, out = review(str(recording), "--plot", str(png), "--video", str(mp4), capsys=capsys)
+    assert code == 0 and "episode ep: success" in out and "reasoning" in out
+    assert png.stat().st_size > 20_000
+    cap = cv2.VideoCapture(str(mp4))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 40
+    ok, frame = cap.read()
+    assert ok and frame.shape[1] == 320 + 560
+
+
+def test_compare_two_recordings(tmp_path, capsys):
+    a, b = record(tmp_path, "a", infer_ms=40.0), record(tmp_path, "b", infer_ms=120.0)
+    code, out = review("compare", str(a), str(b), "--json", capsys=capsys)
+    rows = {r["metric"]: r for r in json.loads(out)["rows"]}
+    assert code == 0 and rows["reasoning p50 ms"]["delta"] == "+80.0"
+
+
+def test_recover_a_file_cut_short(recording, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    data = recording.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert not is_indexed(cut)
+    code, out = review(str(cut), "--json", capsys=capsys)
+    s = json.loads(out)
+    assert code == 0 and not s["files"][0]["complete"]
+    assert "incomplete" in s["episodes"][0]["outcome"]
+    assert 0 < s["topics"]["/ecot/panda1/camera/front/color"] < 40
+    code, out = review("recover", str(cut), capsys=capsys)
+    fixed = tmp_path / "cut.recovered.mcap"
+    assert code == 0 and is_indexed(fixed) and "recovered" in out
+    assert review("recover", str(cut), capsys=capsys)[0] == 2  # never overwrites
+
+
+def test_protowire_reads_foxglove_compressed_image():
+    msg = fg.CompressedImage(timestamp=fg.Timestamp(sec=3, nsec=4), frame_id="cam",
+                             data=b"\xff\xd8jpeg", format="jpeg")
+    assert compressed_image(msg.encode()) == (b"\xff\xd8jpeg", "jpeg")
+
+
+COUNTER = ROOT / "tools" / "mcap-count"
+
+
+@pytest.mark.skipif(shutil.which("node") is None or not (COUNTER / "node_modules" / "@mcap" /
+                                                        "core").is_dir(),
+                    reason="node or tools/mcap-count/node_modules missing (cd tools/mcap-count "
+                           "&& npm ci)")
+def test_independent_reader_counts_the_same(recording, capsys):
+    out = subprocess.run(["node", str(COUNTER / "count.js"), str(recording)], capture_output=True,
+                         text=True, timeout=60, check=True)
+    theirs = json.loads(out.stdout)
+    _, mine = review(str(recording), "--json", capsys=capsys)
+    mine = json.loads(mine)
+    assert theirs["topics"] == mine["topics"] and theirs["messages"] == mine["messages"]
+    assert {"episode", "config", "git", "outcome", "logger"} <= set(theirs["metadata"])
