@@ -116,6 +116,19 @@ class CartesianOtg:
         self._step_rotation(dt)
         self._leash(measured_position, measured_quaternion)
 
+    def brake(self) -> None:
+        """Re-targets to where the desired pose can stop under the budget: the loop's stop."""
+        b = self.budget
+        a = b.acceleration_mps2 / SQRT3
+        stop = self.position + self.velocity * np.abs(self.velocity) / (2 * a)
+        w = self.angular_velocity
+        turn = w * _norm(w) / (2 * b.angular_acceleration_radps2)
+        self.target = np.concatenate((stop, quat_mul(quat_from_rotvec(turn), self.quaternion)))
+
+    @property
+    def at_rest(self) -> bool:
+        return _norm(self.velocity) < 1e-6 and _norm(self.angular_velocity) < 1e-5
+
     def _step_rotation(self, dt):
         b = self.budget
         e = rotvec_between(self.quaternion, self.target[3:])
@@ -147,6 +160,14 @@ class JointOtg:
         self.velocity = np.zeros(7)
         self.target = self.q.copy()
         self.fraction = fraction
+
+    def brake(self) -> None:
+        a = DDQ_MAX_RADPS2 * self.fraction
+        self.target = self.q + self.velocity * np.abs(self.velocity) / (2 * a)
+
+    @property
+    def at_rest(self) -> bool:
+        return float(np.max(np.abs(self.velocity))) < 1e-6
 
     def step(self, dt):
         d = self.target - self.q
@@ -194,13 +215,16 @@ class KinematicsReader:
 _DAMPING_6 = 1e-4 * np.eye(6)
 
 
-def cartesian_torque(k: ArmKinematics, position_d, quaternion_d, q_null, gains: ImpedanceGains):
-    """Cartesian impedance with a nullspace pull toward `q_null`, gravity compensated."""
+def cartesian_torque(k: ArmKinematics, otg: CartesianOtg, q_null, gains: ImpedanceGains):
+    """Cartesian impedance around the OTG's desired pose and twist (the damping acts on the
+    twist error, so the arm tracks a moving goal without a velocity lag), a nullspace pull
+    toward `q_null`, gravity and Coriolis compensated."""
     kt, kr = gains.translational_n_per_m, gains.rotational_nm_per_rad
     twist = k.jacobian @ k.dq
-    e_rot = rotvec_between(k.quaternion, quaternion_d)
-    force = np.concatenate((kt * (position_d - k.position) - 2 * math.sqrt(kt) * twist[:3],
-                            kr * e_rot - 2 * math.sqrt(kr) * twist[3:]))
+    e_rot = rotvec_between(k.quaternion, otg.quaternion)
+    force = np.concatenate((
+        kt * (otg.position - k.position) + 2 * math.sqrt(kt) * (otg.velocity - twist[:3]),
+        kr * e_rot + 2 * math.sqrt(kr) * (otg.angular_velocity - twist[3:])))
     tau = k.jacobian.T @ force
     kn = gains.nullspace_nm_per_rad
     j = k.jacobian

@@ -64,6 +64,8 @@ class GripperModel:
         self.grasp_width_m, self.moving = None, False
 
     def _start(self) -> None:
+        """A new command ramps from where the fingers are (not from an overdriven setpoint)."""
+        self.setpoint_m = self.width_m
         self.moving, self._stalled_s = True, 0.0
 
     def step(self, dt: float, width_m: float, width_speed_mps: float) -> tuple[float, float]:

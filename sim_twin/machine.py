@@ -28,7 +28,7 @@ log = logging.getLogger("sim_twin.node")
 HOME_TOLERANCE_RAD, HOME_SETTLE_TICKS, HOME_TIMEOUT_S = 0.02, 10, 60.0
 HOME_SPEED_RANGE = (0.05, 0.5)
 REST_JOINT_VELOCITY_RADPS = 0.01
-SETTLE_MAX_S, SETTLE_MIN_S = 1.0, 0.05
+SETTLE_MAX_S, SETTLE_MIN_S = 2.0, 0.05  # the library: about 0.3 s, at most 5 s
 GRIPPER_STATE_HZ = 20
 MAX_TARGETS_IN_FLIGHT = 64
 IDLE, ACQUIRED, ACTIVE, STOPPING, FAULTED, HOMING = range(6)
@@ -148,10 +148,12 @@ class ArmMachine:
         elif kind == "lease_lost":
             self._lease_lost(event[1])
         elif kind == "reset":
-            event[1]()  # runs in this thread, between ticks: the guard is reseeded in step
+            # ("reset", do_reset() -> reply bytes, reply): in this thread, between targets, so
+            # the guard steps from the new pose at once (as if the arm had been moved there).
+            body = event[1]()
             if self.guard is not None and self.guard.kind == wire.KIND_CARTESIAN:
                 self.guard.reseed(self.sim.reading().pose)
-            event[2]()
+            event[2](body)
 
     # -- targets ---------------------------------------------------------------------------
 
@@ -326,12 +328,13 @@ class ArmMachine:
         """The library's stop: decelerate, settle (state publishing pauses), land."""
         self._transition(STOPPING, why)
         self.publish_state()
-        self.sim.end_session()
+        self.sim.brake()
         started = time.monotonic()
         while time.monotonic() - started < SETTLE_MAX_S:
             time.sleep(0.01)
-            if time.monotonic() - started >= SETTLE_MIN_S and self.sim.speed() < 0.05:
+            if time.monotonic() - started >= SETTLE_MIN_S and self.sim.settled():
                 break
+        self.sim.end_session()
         self.guard, self.holding = None, False
         if self._episode_live is not None:
             self._episode_sample("end")

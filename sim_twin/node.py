@@ -41,11 +41,11 @@ def open_node_session(endpoint: str) -> zenoh.Session:
     try:
         return zenoh.open(node_config(endpoint))
     except zenoh.ZError as e:
-        text = str(e)
-        if "in use" in text.lower() or "bind" in text.lower() or "address" in text.lower():
+        text = " ".join(str(e).split())
+        if "in use" in text.lower():
             raise NodeError(f"arm.endpoint {endpoint}: the port is already in use (another twin "
-                            f"or franka-node running?): {text.splitlines()[0]}") from None
-        raise NodeError(f"arm.endpoint {endpoint}: cannot listen: {text.splitlines()[0]}") from None
+                            f"or franka-node running?)") from None
+        raise NodeError(f"arm.endpoint {endpoint}: cannot listen: {text[:200]}") from None
 
 
 class NodeServer:

@@ -116,8 +116,22 @@ class TwinSim:
             elif self.mode == "joints":
                 self._joint_otg.target = np.asarray(data7, dtype=float) - JOINT_OFFSETS_RAD
 
+    def brake(self) -> None:
+        """The loop's stop begins: the goal becomes where the desired motion can stop."""
+        with self.lock:
+            if self.mode == "cartesian":
+                self._otg.brake()
+            elif self.mode == "joints":
+                self._joint_otg.brake()
+
+    def settled(self) -> bool:
+        """The desired motion has stopped and the arm is (almost) at rest."""
+        with self.lock:
+            otg = self._otg if self.mode == "cartesian" else self._joint_otg
+            return otg.at_rest and float(np.max(np.abs(self.data.qvel[self._dofs]))) < 0.02
+
     def end_session(self) -> None:
-        """The loop stops: the arm decelerates and holds where it is."""
+        """The loop has stopped: the arm holds where it is."""
         with self.lock:
             self._hold()
 
@@ -153,8 +167,7 @@ class TwinSim:
         k = self._kin()
         if self.mode == "cartesian":
             self._otg.step(self.dt_s, k.position, k.quaternion)
-            tau = control.cartesian_torque(k, self._otg.position, self._otg.quaternion,
-                                           self._q_null, self.gains)
+            tau = control.cartesian_torque(k, self._otg, self._q_null, self.gains)
         else:
             self._joint_otg.step(self.dt_s)
             tau = control.joint_torque(k, self._joint_otg.q, self.gains)

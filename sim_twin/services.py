@@ -1,0 +1,117 @@
+"""The twin's own keys on the agent bus: the privileged `TwinState` (~20 Hz), the reset
+queryable and the camera's `CameraInfo` (~1 Hz)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+
+from agent.bus.keys import Keys
+from agent.bus.messages import TwinState
+from agent.bus.session import Bus
+from agent.config import CameraConfig
+
+from .camera import camera_info
+from .gripper import EPSILON_M
+from .machine import ArmMachine
+from .scene import BOWL_RADIUS_M, BOWL_WALL_HEIGHT_M, CUBE_HALF_M
+from .sim import TwinSim
+from .tasks import TASKS, get_task
+
+log = logging.getLogger("sim_twin.serve")
+
+TWIN_STATE_HZ = 20.0
+INFO_PERIOD_S = 1.0
+
+
+def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
+    """The privileged state: what the scripted expert and the supervisor may read."""
+    r = sim.reading()
+    task = sim.task
+    info = {"instruction": task.instruction, "seed": sim.seed, "object": task.object,
+            "place": task.place, "cube_half_m": CUBE_HALF_M, "bowl_radius_m": BOWL_RADIUS_M,
+            "bowl_wall_height_m": BOWL_WALL_HEIGHT_M, "gripper_grasped": r.gripper.grasped,
+            "gripper_moving": r.gripper.moving, "grasp_epsilon_m": EPSILON_M}
+    info.update(extra or {})
+    return TwinState(
+        t_sim_s=r.time_s, t_mono_ns=time.monotonic_ns(), episode_id=sim.episode_id,
+        task=task.name, ee_pose=tuple(float(v) for v in r.pose),
+        gripper_width_m=float(r.gripper.width_m),
+        objects={k: [float(v) for v in p] for k, p in sim.object_poses().items()},
+        success=sim.success(), info=info)
+
+
+def parse_reset(payload: bytes, current_task: str) -> tuple[str, int, str]:
+    """(task, seed, episode_id) of a reset request, or `ValueError` with the reason."""
+    try:
+        body = json.loads(payload or b"{}")
+    except ValueError as e:
+        raise ValueError(f"not JSON: {e}") from None
+    if not isinstance(body, dict):
+        raise ValueError("expected a JSON object")
+    unknown = sorted(set(body) - {"episode_id", "seed", "task"})
+    if unknown:
+        raise ValueError(f"unknown fields {unknown}; expected episode_id, seed, task")
+    seed, episode, task = body.get("seed"), body.get("episode_id", ""), body.get("task")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError("seed must be an integer")
+    if not isinstance(episode, str):
+        raise ValueError("episode_id must be a string")
+    task = current_task if task in (None, "") else task
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASKS))}")
+    return task, seed, episode
+
+
+class ResetHandler:
+    """`keys.twin_reset`: re-lays the scene for the seed and homes the arm, serialised with the
+    node's targets through the arm thread."""
+
+    def __init__(self, sim: TwinSim, machine: ArmMachine):
+        self.sim, self.machine = sim, machine
+
+    def __call__(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        key = query.key_expr
+
+        def reply(body: bytes) -> None:
+            try:
+                query.reply(key, body)
+            finally:
+                query.drop()
+
+        try:
+            task, seed, episode = parse_reset(payload, self.sim.task.name)
+        except ValueError as e:
+            return reply(json.dumps({"ok": False, "error": str(e)}).encode())
+
+        def do_reset() -> bytes:
+            t = get_task(task)
+            self.sim.reset(t, seed, episode)
+            log.info("reset: task %s, seed %d, episode %r", task, seed, episode)
+            return json.dumps({"ok": True, "task": t.name, "instruction": t.instruction}).encode()
+
+        self.machine.post("reset", do_reset, reply)
+        return None
+
+
+def publish_loop(stopping: threading.Event, period_s: float, publish) -> None:
+    """Calls `publish()` at once and then every `period_s`, until `stopping`; a failure is
+    logged, never fatal."""
+    while True:
+        try:
+            publish()
+        except Exception:  # one bad sample must not end the twin's publishing
+            log.exception("publishing failed")
+        if stopping.wait(period_s):
+            return
+
+
+def info_publisher(bus: Bus, keys: Keys, cfg: CameraConfig):
+    return lambda: bus.publish(keys.camera("info"), camera_info(cfg))
+
+
+def state_publisher(bus: Bus, keys: Keys, sim: TwinSim, stats):
+    return lambda: bus.publish(keys.twin_state, twin_state(sim, stats()), drop=True)
