@@ -219,3 +219,57 @@ def test_rgb8_and_depth_frames_use_foxglove_schemas(tmp_path):
     assert schemas["/ecot/panda1/camera/front/color"] == "foxglove.CompressedImage"
     assert schemas["/ecot/panda1/camera/front/depth"] == "foxglove.RawImage"
     assert schemas["/ecot/panda1/supervisor/episode"] == "ecot.EpisodeEvent"
+
+
+def test_a_slow_disk_never_blocks_the_publisher_and_costs_only_frames():
+    from agent.logger.service import WriterThread
+
+    class SlowRecorder:  # a disk that takes 20 ms per message
+        def __init__(self):
+            self.handled = []
+
+        def handle(self, item):
+            time.sleep(0.02)
+            self.handled.append(item.key)
+
+        def tick(self):
+            pass
+
+        def close(self):
+            pass
+
+    q, slow = DropQueue(max_frames=10), SlowRecorder()
+    writer = WriterThread(q, slow)
+    writer.start()
+    t0 = time.monotonic()
+    for i in range(200):
+        q.push(KEYS.camera("color"), b"x" * 50_000, True)
+        if i % 4 == 0:
+            q.push(KEYS.command, b"c", False)
+            q.push(KEYS.safety_event, b"s", False)
+    push_s = time.monotonic() - t0
+    writer.stop(timeout_s=30)
+    assert push_s < 0.5  # 300 pushes against a 20 ms/message disk
+    assert slow.handled.count(KEYS.command) == 50 and slow.handled.count(KEYS.safety_event) == 50
+    assert q.drops[KEYS.camera("color")] >= 150 and set(q.drops) == {KEYS.camera("color")}
+
+
+def test_live_view_serves_on_loopback_and_takes_records(tmp_path):
+    import socket
+
+    from agent.logger.sink import LiveView
+    live = LiveView("127.0.0.1", 0, "test")
+    try:
+        assert live.port > 0
+        with socket.create_connection(("127.0.0.1", live.port), timeout=2):
+            pass
+        q = DropQueue()
+        rec = Recorder(LoggerSettings(dir=str(tmp_path)), KEYS.root, {}, live=live)
+        run = SyntheticRun(KEYS, width=32, height=24)
+        for key, msg in (run.frame(), run.status()):
+            q.push(key, msg.encode(), False)
+            rec.handle(q.pop(0))
+        assert set(live._channels) >= {"/ecot/panda1/camera/front/color",
+                                       "/ecot/panda1/executor/status"}
+    finally:
+        live.close()

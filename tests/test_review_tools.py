@@ -145,3 +145,12 @@ def test_independent_reader_counts_the_same(recording, capsys):
     mine = json.loads(mine)
     assert theirs["topics"] == mine["topics"] and theirs["messages"] == mine["messages"]
     assert {"episode", "config", "git", "outcome", "logger"} <= set(theirs["metadata"])
+
+
+def test_committed_foxglove_layout_is_current_and_reads_recorded_topics(recording, capsys):
+    from agent.review.layout import build, topics
+    committed = (ROOT / "configs" / "foxglove" / "ecot-panda1.json").read_text()
+    assert committed == build("panda1", "front"), "run: python -m agent.review.layout > " \
+                                                  "configs/foxglove/ecot-panda1.json"
+    _, out = review(str(recording), "--json", capsys=capsys)
+    assert topics(committed) <= set(json.loads(out)["topics"])
