@@ -29,8 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int = 40) -> Path:
     q = DropQueue()
-    rec = Recorder(LoggerSettings(dir=str(tmp_path), drain_s=0.0, chunk_bytes=64_000), KEYS.root, {"robot": "panda1"},
-                   drops=q.drops_snapshot, depth=q.depth)
+    settings = LoggerSettings(dir=str(tmp_path), drain_s=0.0, chunk_bytes=64_000)
+    rec = Recorder(settings, KEYS.root, {"robot": "panda1"}, drops=q.drops_snapshot,
+                   depth=q.depth)
     run = SyntheticRun(KEYS, episode_id=name, infer_ms=infer_ms, width=320, height=240)
 
     def send(key, msg):

@@ -58,7 +58,8 @@ def plot(scans: list[Scan], out: str, title: str = "") -> str:
     ax.set(xlabel="time since first capture (s)", ylabel="latency (ms)",
            title="latency per control step")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=9)
+    ax.set_ylim(bottom=min(0, ax.get_ylim()[0]), top=ax.get_ylim()[1] * 1.25)
+    ax.legend(loc="upper left", ncol=4, fontsize=9, framealpha=0.9)
     for i, stage in enumerate(STAGES):
         h = fig.add_subplot(gs[1, i])
         vals = [ms for _, ms in lat[stage]]

@@ -113,9 +113,11 @@ def render(paths, out: str, fps: float | None = None) -> int:
             canvas = np.zeros((h, img.shape[1] + PANEL_W, 3), np.uint8)
             canvas[:img.shape[0], :img.shape[1]] = img
             canvas[:, img.shape[1]:] = _panel(overlay, h, msg.log_ns)
-            if overlay.safety and msg.log_ns - overlay.safety_ns < 1_500_000_000 or overlay.estop:
+            recent = overlay.safety and msg.log_ns - overlay.safety_ns < 1_500_000_000
+            if recent or overlay.estop:
                 cv2.rectangle(canvas, (0, 0), (img.shape[1] - 1, img.shape[0] - 1), RED, 6)
-            _text(canvas, f"{msg.topic.rsplit('/', 2)[-2]}  t={(msg.publish_ns - stamps[0]) * 1e-9:7.2f}s",
+            t_s = (msg.publish_ns - stamps[0]) * 1e-9
+            _text(canvas, f"{msg.topic.rsplit('/', 2)[-2]}  t={t_s:7.2f}s",
                   (10, img.shape[0] - 12), WHITE, 0.55)
             if writer is None:
                 rate = fps or 15.0
