@@ -48,12 +48,18 @@ def access_control(robot: str = "*") -> dict:
         _rule("local-all", "allow", ALL_MESSAGES, ["ecot/**", "franka/**"]),
         _rule("reasoner-publish", "allow", ["put", "liveliness_token"],
               [f"{k}/policy/action", f"{k}/policy/trace", f"{k}/health/policy"], ["ingress"]),
-        _rule("reasoner-read", "allow", ["declare_subscriber", "put"], reads_for_reasoner),
+        # Reading is declaring a subscriber (ingress) and being sent the data (egress) only:
+        # a reader's own puts on those keys are denied (no fake frames, no fake commands).
+        _rule("reasoner-subscribe", "allow", ["declare_subscriber"], reads_for_reasoner,
+              ["ingress"]),
+        _rule("reasoner-receive", "allow", ["put"], reads_for_reasoner, ["egress"]),
         _rule("operator-command", "allow", ["put", "query"], commands, ["ingress"]),
         _rule("operator-replies", "allow", ["reply"], [f"{k}/executor/cmd/**"], ["egress"]),
-        _rule("operator-read", "allow", ["declare_subscriber", "put", "liveliness_query",
-                                         "declare_liveliness_subscriber", "liveliness_token"],
-              [f"{k}/**"]),
+        _rule("operator-subscribe", "allow", ["declare_subscriber",
+                                              "declare_liveliness_subscriber", "liveliness_query"],
+              [f"{k}/**"], ["ingress"]),
+        _rule("operator-receive", "allow", ["put", "liveliness_token", "reply"], [f"{k}/**"],
+              ["egress"]),
         _rule("remote-no-franka", "deny", ALL_MESSAGES, ["franka/**"]),
     ]
     subjects = [{"id": "local", "link_protocols": ["tcp"]},
@@ -61,10 +67,11 @@ def access_control(robot: str = "*") -> dict:
                 {"id": "operator", "cert_common_names": ["operator"]}]
     policies = [
         {"id": "local", "rules": ["local-all"], "subjects": ["local"]},
-        {"id": "reasoner", "rules": ["reasoner-publish", "reasoner-read", "remote-no-franka"],
-         "subjects": ["gpu-host"]},
-        {"id": "operator", "rules": ["operator-command", "operator-replies", "operator-read",
-                                     "remote-no-franka"], "subjects": ["operator"]},
+        {"id": "reasoner", "rules": ["reasoner-publish", "reasoner-subscribe", "reasoner-receive",
+                                     "remote-no-franka"], "subjects": ["gpu-host"]},
+        {"id": "operator", "rules": ["operator-command", "operator-replies", "operator-subscribe",
+                                     "operator-receive", "remote-no-franka"],
+         "subjects": ["operator"]},
     ]
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
