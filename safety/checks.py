@@ -170,7 +170,7 @@ class Reach(Check):
         if float(np.linalg.norm(rel + v)) <= radius + TOL:
             return d
         a, b, c0 = float(v @ v), float(v @ rel), float(rel @ rel) - radius ** 2
-        s = (-b + math.sqrt(max(b * b - a * c0, 0.0))) / a
+        s = (-b + math.sqrt(max(b * b - a * c0, 0.0))) / a if a > 0.0 else 0.0
         s = min(max(s, 0.0), 1.0)
         d = d.copy()
         d[:3] = v * s
@@ -200,26 +200,24 @@ class Speed(Check):
 class Acceleration(Check):
     """The commanded velocity changes by at most max_accel * dt from the last commanded one, by
     scaling the request down along its own direction; where no scale in [0, 1] can do that, the
-    step is zero (stopping is always allowed: the arm's own controller brakes it)."""
+    step is zero (stopping is always allowed: the arm's own controller brakes it).
+
+    Worked in displacements (|s d - v_prev dt| <= a dt^2), so a tiny dt cannot overflow."""
     name = "acceleration"
 
     def apply(self, d, step, out):
         m, dt = step.motion, step.motion.dt_s
-        if dt <= 0:
-            return d
         for part, prev, acc, unit in (
                 (slice(0, 3), m.velocity_mps, self.limits.max_accel_mps2, "m/s"),
                 (slice(3, 6), m.angular_velocity_radps, self.limits.max_angular_accel_radps2,
                  "rad/s")):
-            u, p, r = d[part] / dt, np.asarray(prev, dtype=float), acc * dt
+            u, p, r = d[part], np.asarray(prev, dtype=float) * dt, acc * dt * dt
             if not u.any() or float(np.linalg.norm(u - p)) <= r + TOL:
                 continue
             s = _largest_scale(u, p, r)
             d = d.copy()
-            before = d[part].copy()
-            d[part] = before * s
-            self.clamp(out, f"velocity change {np.linalg.norm(u - p):.4g} {unit} > {r:.4g} "
-                       f"{unit} in {dt:.3f} s", before, d[part])
+            d[part] = u * s
+            self.clamp(out, f"velocity change over {acc:g} {unit}/s^2 in {dt:.3f} s", u, d[part])
         return d
 
 
@@ -227,7 +225,7 @@ def _largest_scale(u: np.ndarray, p: np.ndarray, r: float) -> float:
     """The largest s in [0, 1] with |s u - p| <= r, or 0 if there is none."""
     a, b, c = float(u @ u), float(u @ p), float(p @ p) - r * r
     disc = b * b - a * c
-    if disc < 0:
+    if a <= 0.0 or disc < 0:  # a: |u|^2 underflows for |u| < 1e-154
         return 0.0
     root = math.sqrt(disc)
     lo, hi = (b - root) / a, (b + root) / a

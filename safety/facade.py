@@ -217,8 +217,9 @@ class Safety:
         return np.zeros(3), np.zeros(3)
 
     def _record_move(self, now_ns, dt, result) -> None:
-        d = result.delta_sent
-        v, w = (d[:3] / dt, d[3:6] / dt) if dt > 0 else (np.zeros(3), np.zeros(3))
+        d, lim = result.delta_sent, self.limits
+        v, w = (d[:3] / dt, d[3:6] / dt) if dt > 1e-6 else (np.zeros(3), np.zeros(3))
+        v, w = _toward(v, lim.max_speed_mps), _toward(w, lim.max_angular_speed_radps)
         self._move, self._hold = _Move(now_ns, v, w, result.target), None
         if result.gripper_open != self._gripper_open:
             self._toggle_ns = now_ns

@@ -16,11 +16,14 @@ import math
 import numpy as np
 
 from .checks import PIPELINE, Rejected, Step, ValidateAction, _t
-from .limits import SafetyLimits
+from .limits import PANDA_MAX_ANGULAR_SPEED_RADPS, PANDA_MAX_SPEED_MPS, SafetyLimits
 from .rotation import canonical_quat, compose_rotvec
 from .types import Clamp, FilterResult, MotionContext, Pose
 
 __all__ = ["Clamp", "FilterResult", "MotionContext", "Pose", "SafetyFilter", "measured_step"]
+
+# A measured TCP farther than this from the base is a broken state, not a pose (reach 0.855 m).
+PLAUSIBLE_M = 2.0
 
 
 class SafetyFilter:
@@ -56,6 +59,8 @@ class SafetyFilter:
         except Rejected as e:
             return self._reject(e, requested)
         target = Pose(step.position_m + d[:3], compose_rotvec(step.quat_xyzw, d[3:6]))
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(target.position_m))):
+            return self._reject(Rejected("output", f"non-finite output {d.tolist()}"), requested)
         return FilterResult(True, target, bool(d[6] > 0.5), d, tuple(clamps), requested=requested)
 
     def _reject(self, e: Rejected, requested: tuple) -> FilterResult:
@@ -71,13 +76,16 @@ def measured_step(measured: Pose, motion: MotionContext) -> Step:
         q = np.asarray(measured.quat_xyzw, dtype=float)
     except (AttributeError, TypeError, ValueError):
         raise Rejected("measured", f"measured pose is not a pose: {measured!r}") from None
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise Rejected("measured", f"measured position {p.tolist()} is not 3 finite numbers")
+    if p.shape != (3,) or not np.all(np.isfinite(p)) or float(np.linalg.norm(p)) > PLAUSIBLE_M:
+        raise Rejected("measured", f"measured position {p.tolist()} is not 3 finite numbers "
+                       f"within {PLAUSIBLE_M} m of the base")
     if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1) > 0.01:
         raise Rejected("measured", f"measured quaternion {q.tolist()} is not a unit quaternion")
     dt = motion.dt_s
     vel = np.r_[np.asarray(motion.velocity_mps, float), np.asarray(motion.angular_velocity_radps, float)]
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0) or vel.shape != (6,) \
-            or not np.all(np.isfinite(vel)):
+            or not np.all(np.isfinite(vel)) \
+            or float(np.linalg.norm(vel[:3])) > PANDA_MAX_SPEED_MPS \
+            or float(np.linalg.norm(vel[3:])) > PANDA_MAX_ANGULAR_SPEED_RADPS:
         raise Rejected("context", f"motion context is not usable: {motion!r}")
     return Step(p, canonical_quat(q), motion)
