@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as e:
-            if e.name == name:  # that group is not part of this install
+            if e.name and (name + ".").startswith(e.name + "."):  # not in this install
                 continue
             raise
         module.add_commands(sub)

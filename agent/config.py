@@ -166,8 +166,41 @@ class LoggerConfig:
     enabled: bool = True
     # One MCAP file per episode in this directory.
     dir: str = "runs"
-    # MCAP chunk compression.
+    # MCAP chunk compression: JPEG frames do not compress further, so lz4 is the cheap default.
     compression: Literal["none", "lz4", "zstd"] = "lz4"
+    # A chunk is closed at this many uncompressed bytes, or after `flush_s`, whichever is first.
+    chunk_bytes: int = 4 << 20
+    # After `kill -9` of the logger, at most this many seconds are lost (the open chunk).
+    flush_s: float = 1.0
+    # Long episodes are split into parts of at most this size or this duration.
+    rotate_bytes: int = 1 << 30
+    rotate_s: float = 600.0
+    # All MCAP files under `dir` stay under this total; the oldest are deleted first. 0: off.
+    disk_budget_bytes: int = 50 << 30
+    # After an episode's end event, keep writing for this long (late actions, commands).
+    drain_s: float = 0.3
+    # Frames waiting for the disk; beyond this the oldest frame is dropped (never other topics).
+    queue_frames: int = 90
+    # A hard cap on queued non-frame messages (memory safety); reaching it is logged as an error.
+    queue_messages: int = 100_000
+    # Foxglove WebSocket live view (foxglove-sdk), loopback by default.
+    live: bool = False
+    live_host: str = "127.0.0.1"
+    live_port: int = 8765
+    # Also record franka-node's raw arm state from `arm.endpoint`, at most at this rate. 0: off.
+    arm_state_hz: float = 0.0
+
+    def __post_init__(self):
+        require(self.chunk_bytes >= 64 << 10, "logger.chunk_bytes", "must be at least 64 KiB")
+        require(0.1 <= self.flush_s <= 10, "logger.flush_s", "must be within 0.1..10 s")
+        require(self.rotate_bytes >= 16 << 20, "logger.rotate_bytes", "must be at least 16 MiB")
+        require(self.rotate_s >= 10, "logger.rotate_s", "must be at least 10 s")
+        require(self.disk_budget_bytes == 0 or self.disk_budget_bytes >= self.rotate_bytes,
+                "logger.disk_budget_bytes", "must be 0 (off) or at least logger.rotate_bytes")
+        require(self.queue_frames >= 1 and self.queue_messages >= 1000, "logger.queue_*",
+                "queue_frames must be >= 1 and queue_messages >= 1000")
+        require(1 <= self.live_port <= 65535, "logger.live_port", "must be a TCP port")
+        require(self.arm_state_hz >= 0, "logger.arm_state_hz", "must be >= 0 (0: off)")
 
 
 @dataclass(frozen=True)
