@@ -57,6 +57,9 @@ class ArmMachine:
     def __init__(self, params: ArmParams, sim: TwinSim):
         self.params, self.sim = params, sim
         self.attach(lambda b: None, lambda b: None, lambda s: None)
+        # Whether a client's lease token exists now (the transport asks Zenoh): a loss that
+        # overtook a re-declaration of the same key must not drop the new lease.
+        self.lease_present: Callable[[int], bool] = lambda client: False
         self._queue: queue.Queue = queue.Queue()
         self._in_flight, self._in_flight_lock = 0, threading.Lock()
         self.phase, self.holder, self.alive = IDLE, 0, set()
@@ -370,6 +373,10 @@ class ArmMachine:
         return None
 
     def _lease_lost(self, client: int) -> None:
+        if self.lease_present(client):
+            log.debug("arm %s: a stale loss of %d's lease (it was declared again)",
+                      self.params.name, client)
+            return
         self.alive.discard(client)
         if client != self.holder:
             return

@@ -68,6 +68,7 @@ class NodeServer:
         self._status_pub = s.declare_publisher(f"franka/node/{self.node_name}/status", **drop)
         self._entities += [state_pub, gripper_pub, episode_pub, self._status_pub]
         m.attach(state_pub.put, gripper_pub.put, episode_pub.put)
+        m.lease_present = self._lease_present
         self._entities.append(s.declare_subscriber(f"franka/{arm}/target", self._on_target))
         self._entities.append(s.declare_subscriber(f"franka/{arm}/gripper/target",
                                                    self._on_gripper))
@@ -123,6 +124,12 @@ class NodeServer:
             return
         kind = "lease_lost" if sample.kind == zenoh.SampleKind.DELETE else "lease_alive"
         self.machine.post(kind, int(text))
+
+    def _lease_present(self, client: int) -> bool:
+        """Asks Zenoh whether `lease/<client>` is alive now (on the arm thread, ~1 ms)."""
+        replies = self.session.liveliness().get(f"franka/{self.arm}/lease/{client}",
+                                                timeout=0.5)
+        return any(reply.ok is not None for reply in replies)
 
     def status(self) -> dict:
         return {"node": self.node_name, "version": NODE_VERSION,

@@ -77,11 +77,12 @@ class TwinSim:
                 d.qpos[adr + 3:adr + 7] = np.r_[pose[6], pose[3:6]]  # MuJoCo is wxyz
             mujoco.mj_forward(self.model, d)
             self.gripper.reset(MAX_WIDTH_M)
+            mode, fraction = getattr(self, "mode", "hold"), getattr(self, "_joint_otg", None)
             self._hold()
-            if self.mode == "cartesian":
+            if mode == "cartesian":
                 self.start_cartesian()
-            elif self.mode == "joints":
-                self.start_joints(self._joint_otg.fraction)
+            elif mode == "joints":
+                self.start_joints(fraction.fraction)
 
     # -- sessions (called by the node) -----------------------------------------------------
 
