@@ -100,10 +100,17 @@ def camera_config_check(cfg: AgentConfig) -> CheckResult:
                   + (f", serial {c.serial}" if c.serial else ", the only camera present"))
 
 
+# The share of camera.fps that passes: a D455 on USB 3 delivers its rate (under 80 % means a
+# USB 2 link, a loaded CPU, or auto-exposure lengthening frames in dim light); the twin renders
+# on the CPU as fast as it can, so half its rate passes.
+MIN_RATE_RATIO = {"real": 0.8, "sim": 0.5}
+
+
 def camera_rate(cfg: AgentConfig, session, window_s: float = 2.0,
-                min_ratio: float = 0.8) -> CheckResult:
+                min_ratio: float | None = None) -> CheckResult:
     """Counts valid color frames on the bus for `window_s` and compares the rate with the
     configured fps."""
+    min_ratio = MIN_RATE_RATIO[cfg.mode] if min_ratio is None else min_ratio
     from ..bus.keys import Keys
     from ..bus.messages import Frame
     from ..bus.session import Bus
@@ -172,6 +179,13 @@ def model_check(cfg: AgentConfig) -> CheckResult:
     if check_model is not None:
         ok, detail = check_model(cfg)
         return CheckResult(name, bool(ok), detail)
+    return model_files_check(cfg)
+
+
+def model_files_check(cfg: AgentConfig) -> CheckResult:
+    """The checkpoint directory `policy.model`: config.json, weights, and the unnorm_key in
+    dataset_statistics.json."""
+    name = "model: checkpoint and unnorm_key"
     ckpt = Path(cfg.policy.model).expanduser()
     if not ckpt.is_dir():
         return failed(name, f"policy.model {cfg.policy.model!r}: no such directory (a checkpoint "
