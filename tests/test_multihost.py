@@ -171,3 +171,61 @@ def test_shipped_zenoh_configs_are_the_generated_ones():
     for name, text in rendered.items():
         assert (shipped / name).read_text() == text, f"regenerate configs/zenoh/{name}"
         zenoh.Config.from_file(str(shipped / name))  # valid JSON5 for zenoh
+
+
+def run_cli(*argv: str) -> int:
+    from agent.hardware.cli import main
+    return main(list(argv))
+
+
+def test_certs_command_writes_the_pki_and_zenoh_configs(tmp_path, capsys):
+    out = tmp_path / "pki"
+    assert run_cli("certs", "--out", str(out), "--router-host", "robot-pc.lab",
+                   "--router-host", "10.0.0.5", "--robot", "panda1") == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["ca.key", "ca.pem", "gpu-host.key", "gpu-host.pem", "operator.key",
+                     "operator.pem", "robot-pc.key", "robot-pc.pem", "zenoh"]
+    router = (out / "zenoh/robot-pc-router.json5").read_text()
+    assert f"{out}/robot-pc.key" in router and "ecot/panda1/policy/action" in router
+    assert "tls/robot-pc.lab:7449" in (out / "zenoh/gpu-host.json5").read_text()
+    from cryptography import x509
+    san = x509.load_pem_x509_certificate((out / "robot-pc.pem").read_bytes()).extensions \
+        .get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "robot-pc.lab" in san.get_values_for_type(x509.DNSName)
+    with pytest.raises(SystemExit) as e:  # never silently replace a CA
+        run_cli("certs", "--out", str(out))
+    assert e.value.code != 0 and "--force" in capsys.readouterr().err
+
+
+def test_router_command_serves_the_cell(cell, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    tls, local = free_port(), free_port()
+    layout = CellLayout(certs_dir=cell["layout"].certs_dir, robot="panda1",
+                        router_tls=f"tls/127.0.0.1:{tls}", router_local=f"tcp/127.0.0.1:{local}",
+                        router_address=f"tls/127.0.0.1:{tls}")
+    files = {p.name: p for p in write_all(layout, tmp_path)}
+    proc = subprocess.Popen([sys.executable, "-m", "agent.hardware.cli", "router",
+                             "--zenoh-config", str(files["robot-pc-router.json5"])], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        assert b"router" in proc.stdout.readline()
+        worker = open_session(BusConfig(anchor=f"tcp/127.0.0.1:{local}"))
+        inbox = Inbox()
+        sub = worker.declare_subscriber(f"{K}/policy/action", inbox)
+        time.sleep(0.3)
+        gpu = zenoh.open(zenoh.Config.from_json5(json.dumps(client_config(layout, "gpu-host"))))
+        time.sleep(0.3)
+        gpu.put(f"{K}/policy/action", "via-router")
+        assert inbox.wait_for(f"{K}/policy/action=via-router")
+        gpu.close()
+        sub.undeclare()
+        worker.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+    assert proc.returncode == 0

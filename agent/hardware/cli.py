@@ -162,3 +162,17 @@ def _router(args) -> int:
         print(f"router {session.info.zid()} up with {path}; SIGTERM stops it", flush=True)
         stop.wait()
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m agent.hardware.cli COMMAND ...`: these commands without the full CLI."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m agent.hardware.cli")
+    add_commands(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
