@@ -220,3 +220,33 @@ def test_a_port_in_use_is_one_clear_error(twin):
     assert result.returncode == 4
     errors = [line for line in result.stderr.splitlines() if "ERROR" in line]
     assert len(errors) == 1 and "already in use" in errors[0], result.stderr
+
+
+def test_expert_worker_acts_for_the_instructed_episode(twin):
+    from agent.bus.messages import Action, Instruction
+    actions = []
+    twin.bus.subscribe(twin.keys.action, Action, lambda msg, k: actions.append(msg))
+    healthy = threading.Event()
+    sub = twin.anchor.liveliness().declare_subscriber(twin.keys.health("policy"),
+                                                      lambda s: healthy.set(), history=True)
+    proc = subprocess.Popen([sys.executable, "-m", "sim_twin.expert_worker", "--config",
+                             str(twin.config)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert healthy.wait(20), "the expert worker never became healthy"
+        assert twin_reset(twin, {"episode_id": "ep-expert", "seed": 4})["ok"]
+        time.sleep(0.5)
+        assert actions == []  # nothing before an instruction
+        twin.bus.publish(twin.keys.instruction, Instruction(
+            seq=1, episode_id="ep-expert", text="put the red cube in the bowl",
+            t_wall_ns=time.time_ns()))
+        wait_until(lambda: len(actions) >= 3, 5.0, "three expert actions")
+        a = actions[-1]
+        assert a.source == "expert" and a.episode_id == "ep-expert" and len(a.delta) == 7
+        assert a.frame_seq > 0 and np.linalg.norm(a.delta[:3]) <= 0.03 + 1e-9
+        period = (actions[-1].t_ready_mono_ns - actions[-2].t_ready_mono_ns) * 1e-9
+        assert period == pytest.approx(0.2, abs=0.08)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0, proc.stderr.read()
+        sub.undeclare()

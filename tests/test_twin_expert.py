@@ -1,0 +1,101 @@
+"""Tasks, the scripted expert in closed loop (in process, no bus) and the expert worker's
+decisions."""
+
+import time
+
+import numpy as np
+import pytest
+
+from agent.bus.messages import Frame, Instruction
+from sim_twin.expert import Expert, grasp_yaw
+from sim_twin.expert_worker import ExpertPolicy
+from sim_twin.rollout import run_episode
+from sim_twin.scene import build_model
+from sim_twin.services import parse_reset, twin_state
+from sim_twin.sim import TwinSim
+from sim_twin.tasks import TASKS, get_task
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(1000)
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_every_task_lays_out_reproducibly_and_starts_unsolved(model, name):
+    task = TASKS[name]
+    a, b = task.layout(5), task.layout(5)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(task.layout(6)[task.object], a[task.object])
+    sim = TwinSim(model, task, 5)
+    sim.step(200)
+    state = twin_state(sim)
+    assert not state.success and state.task == name
+    for pose in state.objects.values():  # inside the safety workspace's x/y box
+        assert 0.25 <= pose[0] <= 0.80 and -0.40 <= pose[1] <= 0.40
+
+
+def test_unknown_task_names_the_known_ones():
+    with pytest.raises(KeyError, match="pick_place_cube"):
+        get_task("stack")
+
+
+@pytest.mark.parametrize("seed", [0, 7, 21])
+def test_expert_solves_pick_place_cube_in_closed_loop(model, seed):
+    sim = TwinSim(model, TASKS["pick_place_cube"], seed)
+    result = run_episode(sim, Expert(), max_sim_s=30.0)
+    assert result.success, result
+    assert result.refused == 0
+
+
+def test_expert_solves_the_green_variant(model):
+    sim = TwinSim(model, TASKS["pick_place_green"], 3)
+    assert run_episode(sim, Expert(), max_sim_s=30.0).success
+
+
+def test_grasp_yaw_folds_to_a_quarter_turn():
+    assert grasp_yaw(0.0) == pytest.approx(0.0)
+    assert grasp_yaw(np.pi / 2 + 0.1) == pytest.approx(0.1)
+    assert abs(grasp_yaw(-1.3)) <= np.pi / 4
+
+
+def test_expert_actions_are_bounded(model):
+    sim = TwinSim(model, TASKS["pick_place_cube"], 2)
+    action = Expert().act(twin_state(sim))
+    assert action.shape == (7,) and np.linalg.norm(action[:3]) <= 0.03 + 1e-9
+    assert action[6] == 1.0
+
+
+def test_policy_waits_for_an_instruction_and_its_episode(model):
+    sim = TwinSim(model, TASKS["pick_place_cube"], 2, )
+    sim.reset(TASKS["pick_place_cube"], 2, "ep-1")
+    state = twin_state(sim)
+    policy = ExpertPolicy(ttl_s=0.5)
+    frame = Frame(seq=9, camera="front", t_capture_mono_ns=time.monotonic_ns(),
+                  t_capture_wall_ns=time.time_ns(), width=4, height=4, encoding="rgb8", data=b"")
+    assert policy.decide(None, state, frame) is None
+    other = Instruction(seq=1, episode_id="ep-0", text="put the red cube in the bowl",
+                        t_wall_ns=time.time_ns())
+    assert policy.decide(other, state, frame) is None  # the twin is in another episode
+    mine = Instruction(seq=2, episode_id="ep-1", text="put the red cube in the bowl",
+                       t_wall_ns=time.time_ns())
+    action = policy.decide(mine, state, frame)
+    assert action.source == "expert" and action.episode_id == "ep-1" and action.frame_seq == 9
+    assert action.t_capture_mono_ns == frame.t_capture_mono_ns and action.ttl_s == 0.5
+    assert len(action.delta) == 7
+
+
+@pytest.mark.parametrize("payload,error", [
+    (b'{"episode_id":"e","seed":3}', None),
+    (b'{"episode_id":"e","seed":3,"task":"pick_place_green"}', None),
+    (b'{"episode_id":"e","seed":"3"}', "seed"),
+    (b'{"episode_id":"e","seed":3,"task":"nope"}', "unknown task"),
+    (b'{"episode_id":"e","seed":3,"colour":1}', "unknown fields"),
+])
+def test_reset_requests(payload, error):
+    if error is None:
+        task, seed, episode = parse_reset(payload, "pick_place_cube")
+        assert seed == 3 and episode == "e" and task in TASKS
+    else:
+        with pytest.raises(ValueError, match=error):
+            parse_reset(payload, "pick_place_cube")
