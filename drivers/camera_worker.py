@@ -22,7 +22,7 @@ from agent.bus.messages import CameraInfo, Frame
 from agent.bus.session import Bus
 from agent.config import CameraConfig
 
-from .errors import FrameTimeoutError
+from .errors import FrameTimeoutError, StaleFrameError
 from .frame_codec import encode_color, encode_depth
 from .realsense import RealSenseCamera
 from .realsense_config import RealSenseConfig
@@ -86,7 +86,7 @@ def make_body(camera_factory: Callable[[CameraConfig], RealSenseCamera]):
             while not ctx.stopping.is_set():
                 try:
                     frame = camera.read(timeout_s=0.5)
-                except FrameTimeoutError as e:
+                except (FrameTimeoutError, StaleFrameError) as e:
                     log.warning("camera: %s", e)
                     continue
                 pub.publish(frame)
@@ -105,12 +105,23 @@ def _realsense(playback: str) -> Callable[[CameraConfig], RealSenseCamera]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from agent.worker import run_worker
+    from agent.config import ConfigError, load_config
+    from agent.worker import run_worker, setup_logging
+
+    setup_logging("camera")
 
     p = argparse.ArgumentParser(prog="python -m drivers.camera_worker", description=__doc__)
     p.add_argument("--config", required=True, help="the run config (YAML)")
     p.add_argument("--playback", default="", help="replay this .db3/.bag recording instead")
     args = p.parse_args(argv)
+    try:  # a camera mode the D455 lacks is a config error (exit 2), not a crash to restart
+        cam = load_config(args.config).camera
+        realsense_config(cam, check_d455_modes=not args.playback)
+    except ConfigError:
+        pass  # run_worker reports it
+    except ValueError as e:
+        log.error("camera: bad config: camera: %s", e)
+        return 2
     return run_worker("camera", args.config, make_body(_realsense(args.playback)))
 
 

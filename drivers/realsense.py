@@ -113,9 +113,12 @@ class RealSenseCamera:
 
     # -- reads -----------------------------------------------------------------------------
 
-    def read(self, timeout_s: float) -> CapturedFrame:
-        """The next frame not returned by `read` before; `FrameTimeoutError` after `timeout_s`."""
+    def read(self, timeout_s: float, max_age_s: float | None = None) -> CapturedFrame:
+        """The next frame not returned by `read` before, waiting up to `timeout_s`
+        (`FrameTimeoutError`). One older than `max_age_s` (default `frame_timeout_s`) is
+        consumed and raises `StaleFrameError` instead of being handed out late."""
         self._require()
+        max_age_s = self.config.frame_timeout_s if max_age_s is None else max_age_s
         deadline = time.monotonic() + timeout_s
         with self._cv:
             while self._latest is None or self._latest.seq <= self._last_read_seq:
@@ -124,8 +127,13 @@ class RealSenseCamera:
                     state = self._capture.stats.state if self._capture else "closed"
                     raise FrameTimeoutError(f"no new frame within {timeout_s:.2f} s ({state})")
                 self._cv.wait(left)
-            self._last_read_seq = self._latest.seq
-            return self._latest
+            frame = self._latest
+            self._last_read_seq = frame.seq
+        age = frame.age_s()
+        if age > max_age_s:
+            raise StaleFrameError(f"frame {frame.seq} is {age * 1e3:.0f} ms old, over "
+                                  f"{max_age_s * 1e3:.0f} ms: skipped")
+        return frame
 
     def read_latest(self, max_age_s: float) -> CapturedFrame:
         """The newest frame; `StaleFrameError` if none is younger than `max_age_s`."""

@@ -107,8 +107,10 @@ def test_a_stale_frame_is_an_error_never_reused():
             cam.read_latest(max_age_s=0.15)
         last = cam.read_latest(max_age_s=10.0)  # still there for a caller who allows it
         assert last.seq >= fresh.seq
-        with pytest.raises(FrameTimeoutError):
-            cam.read(timeout_s=0.2) and cam.read(timeout_s=0.2)
+        with pytest.raises(StaleFrameError, match="skipped"):  # unread, but too old
+            cam.read(timeout_s=0.2, max_age_s=0.15)
+        with pytest.raises(FrameTimeoutError):  # and not handed out again
+            cam.read(timeout_s=0.2, max_age_s=10.0)
 
 
 def test_reconnects_with_backoff_after_a_usb_drop():

@@ -139,3 +139,22 @@ def test_worker_entry_point_plays_back_a_recording(tmp_path):
     assert got.frames["depth"][-1].width == 424
     assert decode_depth(got.frames["depth"][-1].data, 424, 240)[120, 212] == 700
     assert "987654321098" in out.decode()
+
+
+def test_worker_exits_2_on_a_mode_the_d455_lacks(tmp_path):
+    cfg_path = tmp_path / "real.yaml"
+    cfg_path.write_text((ROOT / "configs" / "real.yaml").read_text().replace("fps: 30", "fps: 25"))
+    proc = subprocess.run([sys.executable, "-m", "drivers.camera_worker", "--config",
+                           str(cfg_path)], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 2
+    assert "the D455 streams color and depth at 5, 15, 30, 60 fps; use 30" in proc.stderr
+
+
+def test_drivers_and_hardware_import_without_torch():
+    code = ("import sys; import drivers.realsense, drivers.camera_worker, drivers.realsense_software;"
+            " import agent.hardware.cli, agent.hardware.preflight, agent.hardware.sdnotify;"
+            " assert 'torch' not in sys.modules, 'torch imported'")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr

@@ -47,9 +47,15 @@ def skipped(name, detail):
 def arm_checks(cfg: AgentConfig) -> list[CheckResult]:
     """node reachable, lease free, robot idle without errors: one state read answers all three."""
     import franka_node
+    import zenoh
 
     where = f"franka/{cfg.arm.name}/state at {cfg.arm.endpoint}"
-    node = franka_node.Node(cfg.arm.endpoint)
+    try:
+        node = franka_node.Node(cfg.arm.endpoint)
+    except zenoh.ZError as e:
+        return [failed("arm: node reachable", f"cannot open a session to {cfg.arm.endpoint}: {e}"),
+                skipped("arm: lease free", "node not reachable"),
+                skipped("arm: robot idle, no errors", "node not reachable")]
     try:
         state = node.arm(cfg.arm.name).state(timeout=cfg.arm.connect_timeout_s)
     except franka_node.NodeError as e:
