@@ -140,6 +140,9 @@ class ExecutorConfig:
     # With no valid action for this long, the executor stops the session and disarms (deoxys
     # and polymetis stop after about 1 s of silence). Raise it only for a slow reasoning mode.
     stop_after_s: float = 1.0
+    # A hold aims at where the TCP can stop at this deceleration, per axis: franka-node's default
+    # translational budget is 0.5 m/s^2 as a norm, 0.29 per axis.
+    hold_decel_mps2: float = 0.29
     # Sim only: the supervisor arms the executor at each episode start (it is the operator).
     # A real arm is armed by a person with `ecot-agent arm`.
     arm_on_start: bool = False
@@ -153,6 +156,8 @@ class ExecutorConfig:
                 "must be within (0, 0.25] m/s (ISO 10218-1 reduced speed)")
         require(0 < self.max_angular_velocity_radps <= 2.5, "executor.max_angular_velocity_radps",
                 "must be within (0, 2.5] rad/s (Panda's rotational limit)")
+        require(0.05 <= self.hold_decel_mps2 <= 13.0, "executor.hold_decel_mps2",
+                "must be within 0.05..13 m/s^2 (Panda's translational limit)")
         require(0.2 <= self.stop_after_s <= 10.0, "executor.stop_after_s",
                 "must be within 0.2..10 s")
         require(0 < self.lead_m < 0.05, "executor.lead_m",

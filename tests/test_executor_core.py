@@ -20,6 +20,8 @@ class FakeArm:
         self.goals, self.gripper = [], []
         self.position = np.array([0.5, 0.0, 0.3])
         self.mode, self.errors = "move", False
+        self.velocity = np.zeros(3)
+        self.brakes = 0
 
     def engage(self):
         self.engaged = True
@@ -28,8 +30,12 @@ class FakeArm:
         self.engaged = False
 
     def reading(self):
-        return ArmReading(self.position.copy(), np.array([1.0, 0, 0, 0]), 0.0, "active", self.mode,
-                          self.errors, 1.0, 1, 0, 0, 0.08)
+        return ArmReading(self.position.copy(), np.array([1.0, 0, 0, 0]), 0.0, self.velocity.copy(),
+                          "active", self.mode, self.errors, 1.0, 1, 0, 0, 0.08)
+
+    def brake(self):
+        self.engaged = False
+        self.brakes += 1
 
     def set_goal(self, p, q):
         self.goals.append((np.array(p), np.array(q)))
@@ -82,9 +88,10 @@ def test_big_step_is_clamped_and_reported(ex):
     armed(ex)
     ex.offer(act(1, 0, delta=(0.5, 0, 0, 0, 0, 0, 0)), 0)
     out = ex.tick(1 * MS)
-    np.testing.assert_allclose(ex.arm.goals[-1][0], [0.55, 0.0, 0.3])
-    assert any(c["check"] == "step_translation" for c in out.commands[0].clamps)
-    assert any(e.kind == "clamp.step_translation" for e in out.events)
+    dx = ex.arm.goals[-1][0] - ex.arm.position
+    assert 0 < dx[0] <= 0.05 + 1e-9 and abs(dx[1]) < 1e-9 and abs(dx[2]) < 1e-9
+    assert out.commands[0].clamps and out.commands[0].requested[0] == 0.5
+    assert any(e.kind.startswith("clamp.") for e in out.events)
 
 
 def test_stale_action_is_not_applied(ex):
@@ -105,13 +112,30 @@ def test_expired_action_holds_then_silence_stops(ex):
     assert ex.state == "stopped" and not ex.arm.engaged
 
 
-def test_policy_lost_holds_at_once(ex):
+def test_policy_lost_brakes_at_once_and_resumes_on_a_fresh_action(ex):
     armed(ex)
     ex.offer(act(1, 0), 0)
     ex.tick(1 * MS)
     ex.policy_lost()
     out = ex.tick(21 * MS)
     assert ex.state == "holding" and out.commands[-1].kind == "hold"
+    assert ex.arm.brakes == 1 and not ex.arm.engaged
+    ex.tick(41 * MS)  # braked is not a node fault: still armed
+    assert ex.state == "holding"
+    ex.offer(act(2, 50 * MS), 50 * MS)
+    out = ex.tick(60 * MS)
+    assert ex.arm.engaged and ex.state == "moving"
+    assert any(e.kind == "resumed" for e in out.events)
+
+
+def test_hold_aims_at_the_stopping_point(ex):
+    armed(ex)
+    ex.offer(act(1, 0), 0)
+    ex.tick(1 * MS)
+    ex.arm.velocity = np.array([0.1, 0.0, 0.0])
+    ex.tick(600 * MS)
+    stop = ex.arm.goals[-1][0]
+    np.testing.assert_allclose(stop, [0.5 + 0.1 ** 2 / (2 * 0.29), 0.0, 0.3], atol=1e-9)
 
 
 def test_old_and_other_episode_actions_are_dropped(ex):

@@ -167,7 +167,8 @@ def body(ctx: WorkerContext) -> None:
         return
     try:
         ex = Executor(arm, SafetyFilter(cfg.safety), action_ttl_s=cfg.policy.action_ttl_s,
-                      stop_after_s=cfg.executor.stop_after_s)
+                      stop_after_s=cfg.executor.stop_after_s,
+                      hold_decel_mps2=cfg.executor.hold_decel_mps2, hold_lead_m=cfg.executor.lead_m)
         proc = ExecutorProcess(ctx, arm, ex)
         proc.wire()
         ctx.ready()

@@ -29,6 +29,7 @@ class ArmReading:
     position_m: np.ndarray     # (3,) TCP, base frame
     quat_xyzw: np.ndarray      # (4,)
     speed_mps: float           # TCP speed from successive states
+    velocity_mps: np.ndarray   # (3,) TCP velocity from successive states
     phase: str
     robot_mode: str
     has_errors: bool
@@ -61,7 +62,7 @@ class FrankaArm:
         self._targets = None
         self._lock = threading.Lock()
         self._prev = None  # (t_node_ns, position) of the previous state
-        self._speed_mps = 0.0
+        self._velocity_mps = np.zeros(3)
         self._gripper_open: bool | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -96,6 +97,16 @@ class FrankaArm:
             lead=s.lead_m, angular_lead=s.angular_lead_rad, rate=s.rate_hz)
         self._gripper_open = None
 
+    def brake(self) -> None:
+        """Stops the session now, keeping the lease: the node decelerates in place (the
+        library's stop, about 0.3 s). `engage()` starts a new session."""
+        targets, self._targets = self._targets, None
+        if targets is not None:
+            try:
+                targets.stop()
+            except Exception as e:  # the node may have ended the session already
+                log.warning("brake: %s", e)
+
     def disengage(self) -> None:
         """Stops the session and gives the lease back; safe to call in any state."""
         targets, self._targets = self._targets, None
@@ -127,8 +138,7 @@ class FrankaArm:
             if self._prev is not None:
                 dt = (state.t_node_ns - self._prev[0]) * 1e-9
                 if dt > 0:
-                    raw = float(np.linalg.norm(pos - self._prev[1])) / dt
-                    self._speed_mps = raw
+                    self._velocity_mps = (pos - self._prev[1]) / dt
             self._prev = (state.t_node_ns, pos)
 
     def reading(self) -> ArmReading | None:
@@ -138,10 +148,10 @@ class FrankaArm:
             return None
         g = arm.gripper._latest
         with self._lock:
-            speed = self._speed_mps
+            velocity = self._velocity_mps.copy()
         return ArmReading(
             position_m=np.array(state.position), quat_xyzw=np.array(state.quaternion),
-            speed_mps=speed, phase=state.phase, robot_mode=state.robot_mode,
+            speed_mps=float(np.linalg.norm(velocity)), velocity_mps=velocity, phase=state.phase, robot_mode=state.robot_mode,
             has_errors=state.has_errors, success_rate=state.control_command_success_rate,
             holder=state.holder, t_node_ns=state.t_node_ns, received_ns=state.received_ns,
             gripper_width_m=float(g.width) if g is not None else float("nan"))

@@ -38,8 +38,11 @@ class _Pending:
 
 
 class Executor:
-    def __init__(self, arm, safety: SafetyFilter, *, action_ttl_s: float, stop_after_s: float):
+    def __init__(self, arm, safety: SafetyFilter, *, action_ttl_s: float, stop_after_s: float,
+                 hold_decel_mps2: float = 0.29, hold_lead_m: float = 0.03):
         self.arm, self.safety = arm, safety
+        self.hold_decel_mps2, self.hold_lead_m = hold_decel_mps2, hold_lead_m
+        self.braked = False  # armed, the session stopped by a brake; re-enabled on a fresh action
         self.ttl_ns = int(action_ttl_s * 1e9)
         self.stop_after_ns = int(stop_after_s * 1e9)
         self._lock = threading.Lock()
@@ -94,7 +97,7 @@ class Executor:
             self.arm.engage()
         except Exception as e:  # the node refused: lease held, faulted, unreachable
             return f"the arm refused: {e}"
-        self.estopped = False
+        self.estopped, self.braked = False, False
         self.state, self.reason = "holding", "armed by the operator"
         self._last_valid_ns = now
         self._pending, self._applied = None, None
@@ -110,6 +113,7 @@ class Executor:
         if self.arm.engaged and self.state in ("moving", "holding"):
             self._hold(now, out, reason)
         self.arm.disengage()
+        self.braked = False
         self.state = "estop" if kind == "estop" else ("stopped" if kind == "stop" else "disarmed")
         self.estopped = self.estopped or kind == "estop"
         self.reason = reason
@@ -147,7 +151,7 @@ class Executor:
         return out
 
     def _arm_problem(self, r) -> str:
-        if not self.arm.engaged:
+        if not self.arm.engaged and not self.braked:
             return f"the node ended the session (phase {r.phase}, mode {r.robot_mode})"
         if r.robot_mode in STOPPING_MODES:
             return f"robot mode {r.robot_mode}"
@@ -170,6 +174,14 @@ class Executor:
             out.events.append(self._event(now, "rejected", result.reason, a.delta, ()))
             self._hold_if_due(now, out, False)
             return
+        if self.braked:
+            try:
+                self.arm.engage()
+            except Exception as e:  # the node refused a new session
+                self.disarm(now, out, f"could not resume after a brake: {e}", "stop")
+                return
+            self.braked = False
+            out.events.append(self._event(now, "resumed", "fresh action after a brake"))
         self.arm.set_goal(result.target.position_m, result.target.quat_xyzw)
         self.arm.set_gripper(bool(result.gripper_open))
         self._applied, self._applied_ns, self._last_valid_ns = a, now, now
@@ -186,20 +198,34 @@ class Executor:
         if now - self._last_valid_ns > self.stop_after_ns:
             self.disarm(now, out, f"no valid action for {self.stop_after_ns / 1e9:.1f} s", "stop")
             return
+        if hold_now and self.arm.engaged:
+            # The policy is gone: the node's own stop decelerates in place, fastest and exact.
+            self._hold(now, out, "policy lost")
+            self.arm.brake()
+            self.braked = True
+            out.events.append(self._event(now, "brake", "policy lost: session stopped, lease kept"))
+            return
         expired = self._applied is None or now - self._applied_ns > self.ttl_ns
-        if self.state == "moving" and (expired or hold_now):
-            why = "policy lost" if hold_now else "action expired"
-            self._hold(now, out, why)
-            out.events.append(self._event(now, "hold", why))
+        if self.state == "moving" and expired:
+            self._hold(now, out, "action expired")
+            out.events.append(self._event(now, "hold", "action expired"))
 
     def _hold(self, now: int, out: Outbox, why: str) -> None:
+        """Goal = where the TCP can stop from its measured velocity at `hold_decel_mps2`
+        (a goal behind a moving arm makes it overshoot and come back)."""
         reading = self.arm.reading()
         if reading is None or not self.arm.engaged:
             return
-        self.arm.set_goal(reading.position_m, reading.quat_xyzw)
+        v = np.asarray(reading.velocity_mps, dtype=float)
+        ahead = v * np.abs(v) / (2.0 * self.hold_decel_mps2)
+        n = float(np.linalg.norm(ahead))
+        if n > self.hold_lead_m:
+            ahead *= self.hold_lead_m / n
+        goal = Pose(reading.position_m + ahead, reading.quat_xyzw)
+        self.arm.set_goal(goal.position_m, goal.quat_xyzw)
         self.state, self.reason = "holding", why
         measured = Pose(reading.position_m, reading.quat_xyzw)
-        out.commands.append(self._command(now, "hold", None, measured, measured, None, (), [], 0.0))
+        out.commands.append(self._command(now, "hold", None, measured, goal, None, (), [], 0.0))
 
     # -- messages ----------------------------------------------------------------------------
 
