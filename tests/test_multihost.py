@@ -229,3 +229,13 @@ def test_router_command_serves_the_cell(cell, tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=10)
     assert proc.returncode == 0
+
+
+def test_the_agents_own_bus_session_works_as_the_gpu_host(cell):
+    """What the runbook says: bus.mode client, bus.anchor the router's TLS endpoint,
+    bus.zenoh_config the generated gpu-host.json5."""
+    bus_cfg = BusConfig(mode="client", anchor=f"tls/127.0.0.1:{cell['tls']}",
+                        zenoh_config=str(cell["files"]["gpu-host.json5"]))
+    with open_session(bus_cfg) as gpu:
+        time.sleep(0.3)
+        settle(gpu, cell, "gpu-agent-session")
