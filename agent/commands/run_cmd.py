@@ -19,6 +19,8 @@ def add_commands(sub) -> None:
     p.add_argument("--episodes", type=int, help="override episodes.count")
     p.add_argument("--json", action="store_true", help="print one JSON object with the results")
     p.add_argument("--quiet", action="store_true", help="no live reasoning trace")
+    p.add_argument("--preflight", action="store_true",
+                   help="run the preflight checklist once the workers are up (always under systemd)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=_run)
 
@@ -48,7 +50,8 @@ def _run(args) -> int:
     try:
         results, run_dir = run_agent(cfg, stopping=stopping, on_episode=progress.episode,
                                      on_tick=progress.tick,
-                                     on_trace=None if args.quiet else progress.trace)
+                                     on_trace=None if args.quiet else progress.trace,
+                                     preflight=True if args.preflight else None)
     except RunError as e:
         progress.close()
         raise CommandError(str(e), code=1) from None

@@ -28,10 +28,11 @@ class SupervisorError(RuntimeError):
 
 class Supervisor:
     def __init__(self, cfg: AgentConfig, config_path: Path, run_dir: Path, health: HealthTracker,
-                 stopping: threading.Event, specs: list[WorkerSpec] | None = None):
+                 stopping: threading.Event, specs: list[WorkerSpec] | None = None,
+                 env: dict | None = None):
         self.cfg, self.config_path, self.run_dir = cfg, config_path, run_dir
         self.health, self.stopping = health, stopping
-        self.procs = [ManagedProcess(s, config_path, run_dir / "logs")
+        self.procs = [ManagedProcess(s, config_path, run_dir / "logs", env)
                       for s in (specs if specs is not None else workers_for(cfg))]
         self.failure: str = ""
         self._shutting_down = threading.Event()
