@@ -1,0 +1,106 @@
+"""The ECoT trace: prompt template, tags, formatting and parsing by tag (never by position).
+
+    TASK: ... PLAN: ... VISIBLE OBJECTS: ... SUBTASK REASONING: ... SUBTASK: ... MOVE REASONING: ...
+    MOVE: ... GRIPPER POSITION: ... ACTION: <7 action tokens>
+
+Bridge checkpoints use `BRIDGE_ORDER`; LIBERO checkpoints put VISIBLE OBJECTS after GRIPPER
+POSITION (`LIBERO_ORDER`). Boxes are `name [x1, y1, x2, y2]` in 256x256 pixels; the gripper
+position is 5 future (x, y) points as a flat list of 10 integers.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+PROMPT_TEMPLATE = (
+    "A chat between a curious user and an artificial intelligence assistant. The assistant gives "
+    "helpful, detailed, and polite answers to the user's questions. USER: What action should the "
+    "robot take to {instruction}? ASSISTANT:"
+)
+
+TASK, PLAN, VISIBLE, SUBTASK_REASONING, SUBTASK = (
+    "TASK:", "PLAN:", "VISIBLE OBJECTS:", "SUBTASK REASONING:", "SUBTASK:")
+MOVE_REASONING, MOVE, GRIPPER, ACTION = "MOVE REASONING:", "MOVE:", "GRIPPER POSITION:", "ACTION:"
+
+TAGS: tuple[str, ...] = (TASK, PLAN, VISIBLE, SUBTASK_REASONING, SUBTASK, MOVE_REASONING, MOVE,
+                         GRIPPER, ACTION)
+BRIDGE_ORDER: tuple[str, ...] = TAGS
+LIBERO_ORDER: tuple[str, ...] = (TASK, PLAN, SUBTASK_REASONING, SUBTASK, MOVE_REASONING, MOVE,
+                                 GRIPPER, VISIBLE, ACTION)
+ORDERS: dict[str, tuple[str, ...]] = {"bridge": BRIDGE_ORDER, "libero": LIBERO_ORDER}
+# Slow-changing steps (the paper's high-level reasoning); the rest are refreshed every step.
+HIGH_LEVEL: frozenset[str] = frozenset({TASK, PLAN, SUBTASK_REASONING, SUBTASK})
+
+# Longest tags first, so that "SUBTASK REASONING:" is not read as "SUBTASK:" or "TASK:".
+_TAG_RE = re.compile("|".join(re.escape(t) for t in sorted(TAGS, key=len, reverse=True)))
+
+
+def prompt_text(instruction: str) -> str:
+    """The ECoT prompt up to `ASSISTANT:`; the first tag (`TASK:`) follows it."""
+    return PROMPT_TEMPLATE.format(instruction=instruction.strip().rstrip("?.!").lower())
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One step's reasoning: text per tag, in the order generated (ACTION text excluded)."""
+    steps: tuple[tuple[str, str], ...] = ()
+
+    def get(self, tag: str, default: str = "") -> str:
+        return next((text for t, text in self.steps if t == tag), default)
+
+    @property
+    def tags(self) -> tuple[str, ...]:
+        return tuple(t for t, _ in self.steps)
+
+    def text(self) -> str:
+        return format_trace(self.steps)
+
+
+def format_trace(steps) -> str:
+    """`TAG text TAG text ...`, one space between parts."""
+    return " ".join(f"{tag} {text}".strip() for tag, text in steps)
+
+
+def parse_trace(text: str) -> Trace:
+    """Splits `text` at every tag, wherever the tags are and in whatever order."""
+    matches = list(_TAG_RE.finditer(text))
+    steps = []
+    for m, nxt in zip(matches, matches[1:] + [None]):
+        end = nxt.start() if nxt is not None else len(text)
+        steps.append((m.group(0), text[m.end():end].strip()))
+    return Trace(tuple(steps))
+
+
+_BOX_RE = re.compile(r"([^\[\],]+?)\s*\[\s*(\d+)\s*,\s*(\d+)\s*,\s*(\d+)\s*,\s*(\d+)\s*\]")
+
+
+def parse_boxes(text: str) -> list[tuple[str, tuple[int, int, int, int]]]:
+    """VISIBLE OBJECTS text -> [(name, (x1, y1, x2, y2))], pixels of the 256x256 image."""
+    return [(m.group(1).strip(" ,"), tuple(int(m.group(i)) for i in range(2, 6)))
+            for m in _BOX_RE.finditer(text)]
+
+
+def parse_gripper(text: str) -> list[tuple[int, int]]:
+    """GRIPPER POSITION text -> up to 5 future (x, y) points; [] if it is not a list of ints."""
+    nums = [int(n) for n in re.findall(r"-?\d+", text)]
+    return list(zip(nums[0::2], nums[1::2]))
+
+
+@dataclass
+class StepStats:
+    """What one reasoning step cost: for the Trace message."""
+    tag: str
+    text: str = ""
+    tokens_generated: int = 0
+    tokens_processed: int = 0
+    ms: float = 0.0
+    cache_hit_tokens: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = {"tag": self.tag, "text": self.text, "tokens_generated": self.tokens_generated,
+             "tokens_processed": self.tokens_processed, "ms": round(self.ms, 3),
+             "cache_hit_tokens": self.cache_hit_tokens}
+        d.update(self.extra)
+        return d

@@ -1,0 +1,23 @@
+"""Engines: one interface (`base.Engine`), transformers and vLLM implementations.
+
+    ENGINES = {"transformers": ..., "transformers-static": ..., "vllm": ...}
+`make_engine(name, policy, **opts)` builds one; the heavy modules are imported on demand.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+# name -> (module, class): explicit, imported only when that engine is built.
+ENGINES: dict[str, tuple[str, str]] = {
+    "transformers": ("agent.reasoner.engines.hf", "ContinuousEngine"),
+    "transformers-static": ("agent.reasoner.engines.hf", "StaticEngine"),
+    "vllm": ("agent.reasoner.engines.vllm_engine", "VllmEngine"),
+}
+
+
+def make_engine(name: str, policy, **opts):
+    if name not in ENGINES:
+        raise ValueError(f"unknown engine {name!r}; choose one of {sorted(ENGINES)}")
+    module, cls = ENGINES[name]
+    return getattr(import_module(module), cls)(policy, **opts)

@@ -1,0 +1,147 @@
+"""`PolicyModel`: the one interface every engine drives, whatever the checkpoint layout.
+
+An image enters the decoder as placeholder ids: each frame gets fresh ids `V + slot*P + k`
+(V = embedding rows, P = image tokens) whose embeddings `ImageAwareEmbedding` looks up in the
+`ImageTable`. A prompt is then a plain list of ids, so token-id engines (transformers' continuous
+batching with block sharing) batch, cache and share prefixes correctly: a new frame never hits an
+old frame's cached blocks, and all requests of one frame share the image prefix.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .. import ecot
+from ..actions import ActionStats, ActionTokenizer
+
+_SLOTS = 1 << 20  # frame slots before ids wrap (~58 h at 5 Hz; old blocks are long evicted)
+
+
+class ImageTable:
+    """Thread-safe map from placeholder ids to image embeddings; keeps the newest `keep` frames."""
+
+    def __init__(self, base_id: int, tokens_per_image: int, keep: int = 8):
+        self.base_id, self.tokens_per_image, self.keep = base_id, tokens_per_image, keep
+        self._frames: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self._pixels: dict[int, np.ndarray] = {}
+        self._next = 0
+        self._lock = threading.Lock()
+
+    def add(self, embeds: torch.Tensor, rgb: np.ndarray | None = None) -> tuple[int, ...]:
+        """Registers one frame's [P, H] embeddings; returns its P placeholder ids."""
+        assert embeds.shape[0] == self.tokens_per_image, embeds.shape
+        with self._lock:
+            slot = self._next
+            self._next = (self._next + 1) % _SLOTS
+            self._frames[slot] = embeds.detach()
+            if rgb is not None:
+                self._pixels[slot] = rgb
+            while len(self._frames) > self.keep:
+                old, _ = self._frames.popitem(last=False)
+                self._pixels.pop(old, None)
+        start = self.base_id + slot * self.tokens_per_image
+        return tuple(range(start, start + self.tokens_per_image))
+
+    def is_placeholder(self, token_id: int) -> bool:
+        return token_id >= self.base_id
+
+    def slot_of(self, token_id: int) -> int:
+        return (token_id - self.base_id) // self.tokens_per_image
+
+    def pixels(self, slot: int) -> np.ndarray | None:
+        with self._lock:
+            return self._pixels.get(slot)
+
+    def lookup(self, ids: torch.Tensor) -> torch.Tensor:
+        """[n] placeholder ids -> [n, H] embeddings."""
+        rel = ids - self.base_id
+        slots, k = rel // self.tokens_per_image, rel % self.tokens_per_image
+        with self._lock:
+            frames = {s: self._frames[s] for s in slots.unique().tolist()}
+        out = torch.stack([frames[s][j] for s, j in zip(slots.tolist(), k.tolist())])
+        return out
+
+
+class ImageAwareEmbedding(nn.Module):
+    """The decoder's token embedding, with image placeholders resolved; counts tokens processed."""
+
+    def __init__(self, inner: nn.Embedding, table: ImageTable):
+        super().__init__()
+        self.inner, self.table = inner, table
+        self.weight = inner.weight  # tied heads and vLLM export read `.weight`
+        self.tokens_processed = 0
+        self._lock = threading.Lock()
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        with self._lock:
+            self.tokens_processed += int(ids.numel())
+        is_img = ids >= self.table.base_id
+        out = self.inner(torch.where(is_img, torch.zeros_like(ids), ids))
+        if bool(is_img.any()):
+            out = out.clone()
+            out[is_img] = self.table.lookup(ids[is_img]).to(out.dtype)
+        return out
+
+
+@dataclass
+class PolicyModel:
+    """A loaded policy: decoder + image encoder + tokenizer + action decoding."""
+    name: str
+    layout: str                       # "twin" | "openvla"
+    lm: nn.Module                     # a transformers LlamaForCausalLM (embeddings wrapped)
+    tokenizer: object
+    actions: ActionTokenizer
+    stats: ActionStats | None
+    num_image_tokens: int
+    encoder: object                   # callable: uint8 HxWx3 (224) -> [P, H] tensor
+    ckpt_dir: Path
+    order: tuple[str, ...] = ecot.BRIDGE_ORDER
+    tag_ids: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    images: ImageTable | None = None
+    llm_dir: Path | None = None       # a plain Llama directory (vLLM prompt-embeds serving)
+
+    @property
+    def bos_id(self) -> int:
+        return int(self.tokenizer.bos_token_id)
+
+    @property
+    def eos_id(self) -> int:
+        return int(self.tokenizer.eos_token_id)
+
+    @property
+    def embedding(self) -> ImageAwareEmbedding:
+        return self.lm.get_input_embeddings()
+
+    @torch.no_grad()
+    def encode_image(self, rgb224: np.ndarray) -> tuple[int, ...]:
+        """A 224x224x3 uint8 frame -> its placeholder ids (embeddings registered)."""
+        return self.images.add(self.encoder(rgb224), rgb224)
+
+    def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
+        """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""
+        text = self.tokenizer.encode(ecot.prompt_text(instruction), add_special_tokens=False)
+        return [self.bos_id, *image_ids, *text]
+
+    def decode(self, ids) -> str:
+        return self.tokenizer.decode([i for i in ids if i < self.actions.vocab_size],
+                                     skip_special_tokens=False).strip()
+
+    def stop_ids(self) -> tuple[int, ...]:
+        """Ids that end a step: any single-token tag, and EOS."""
+        return tuple(t[0] for t in self.tag_ids.values() if len(t) == 1) + (self.eos_id,)
+
+
+def wrap_embeddings(lm: nn.Module, num_image_tokens: int, keep: int = 16) -> ImageTable:
+    inner = lm.get_input_embeddings()
+    if isinstance(inner, ImageAwareEmbedding):
+        return inner.table
+    table = ImageTable(inner.weight.shape[0], num_image_tokens, keep)
+    lm.set_input_embeddings(ImageAwareEmbedding(inner, table))
+    return table

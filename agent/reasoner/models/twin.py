@@ -1,0 +1,149 @@
+"""The twin policy: a small ViT -> MLP projector -> Llama decoder, the OpenVLA shape in miniature.
+
+Trainable: `forward(input_ids, pixel_values, attention_mask, labels)` inserts the image patches
+after BOS (as OpenVLA does) and returns logits and, with labels, the loss (image positions and
+-100 labels are ignored). A checkpoint is one directory:
+
+    config.json                 {"model_type": "ecot-twin", "twin": TwinConfig fields, ...}
+    vision.safetensors          vision.* and projector.* weights
+    llm/config.json, llm/model.safetensors   a standard HF Llama (vLLM loads it as is)
+    tokenizer.json, tokenizer_config.json, special_tokens_map.json
+    dataset_statistics.json     OpenVLA layout, key "twin"
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    image_size_px: int = 224
+    patch_px: int = 28            # 8 x 8 = 64 image tokens
+    vision_width: int = 192
+    vision_layers: int = 2
+    vision_heads: int = 3
+    hidden: int = 256             # decoder width; head_dim = hidden / heads = 64 (vLLM CPU needs 64)
+    layers: int = 4
+    heads: int = 4
+    intermediate: int = 1024
+    vocab_size: int = 2048
+    max_positions: int = 1024
+    tie_embeddings: bool = True
+    init_std: float = 0.02
+
+    @property
+    def num_image_tokens(self) -> int:
+        return (self.image_size_px // self.patch_px) ** 2
+
+    def llama_config(self):
+        from transformers import LlamaConfig
+        return LlamaConfig(vocab_size=self.vocab_size, hidden_size=self.hidden,
+                           intermediate_size=self.intermediate, num_hidden_layers=self.layers,
+                           num_attention_heads=self.heads, num_key_value_heads=self.heads,
+                           max_position_embeddings=self.max_positions, bos_token_id=1,
+                           eos_token_id=2, pad_token_id=0, tie_word_embeddings=self.tie_embeddings,
+                           initializer_range=self.init_std, architectures=["LlamaForCausalLM"])
+
+
+class TwinVision(nn.Module):
+    """Patchify -> learned positions -> pre-norm transformer encoder -> LayerNorm."""
+
+    def __init__(self, cfg: TwinConfig):
+        super().__init__()
+        self.patch = nn.Conv2d(3, cfg.vision_width, cfg.patch_px, stride=cfg.patch_px)
+        self.pos = nn.Parameter(torch.randn(1, cfg.num_image_tokens, cfg.vision_width) * 0.02)
+        layer = nn.TransformerEncoderLayer(cfg.vision_width, cfg.vision_heads,
+                                           4 * cfg.vision_width, dropout=0.0, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.blocks = nn.TransformerEncoder(layer, cfg.vision_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(cfg.vision_width)
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        x = self.patch(pixel_values).flatten(2).transpose(1, 2) + self.pos
+        return self.norm(self.blocks(x))
+
+
+class Projector(nn.Module):
+    def __init__(self, vision_width: int, hidden: int):
+        super().__init__()
+        self.fc1, self.act, self.fc2 = nn.Linear(vision_width, hidden), nn.GELU(), nn.Linear(hidden, hidden)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class TwinPolicy(nn.Module):
+    def __init__(self, cfg: TwinConfig):
+        super().__init__()
+        from transformers import LlamaForCausalLM
+        self.cfg = cfg
+        self.vision = TwinVision(cfg)
+        self.projector = Projector(cfg.vision_width, cfg.hidden)
+        self.llm = LlamaForCausalLM(cfg.llama_config())
+
+    def image_embeds(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """[B, 3, 224, 224] normalised pixels -> [B, P, hidden] decoder inputs."""
+        return self.projector(self.vision(pixel_values))
+
+    def forward(self, input_ids, pixel_values, attention_mask=None, labels=None):
+        emb = self.llm.get_input_embeddings()(input_ids)
+        img = self.image_embeds(pixel_values.to(emb.dtype))
+        embeds = torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
+        n_img = img.shape[1]
+        if attention_mask is not None:
+            ones = attention_mask.new_ones(attention_mask.shape[0], n_img)
+            attention_mask = torch.cat([attention_mask[:, :1], ones, attention_mask[:, 1:]], dim=1)
+        if labels is not None:
+            ignore = labels.new_full((labels.shape[0], n_img), -100)
+            labels = torch.cat([labels[:, :1], ignore, labels[:, 1:]], dim=1)
+        return self.llm(inputs_embeds=embeds, attention_mask=attention_mask, labels=labels)
+
+    # -- persistence ------------------------------------------------------------------------
+
+    def save(self, out_dir: str | Path, tokenizer=None, stats: dict | None = None,
+             order: str = "bridge") -> Path:
+        from safetensors.torch import save_file
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"model_type": "ecot-twin", "format_version": 1, "order": order,
+                "twin": asdict(self.cfg)}
+        (out / "config.json").write_text(json.dumps(meta, indent=2))
+        vis = {f"vision.{k}": v for k, v in self.vision.state_dict().items()}
+        vis.update({f"projector.{k}": v for k, v in self.projector.state_dict().items()})
+        save_file({k: v.contiguous() for k, v in vis.items()}, str(out / "vision.safetensors"))
+        self.llm.save_pretrained(out / "llm", safe_serialization=True)
+        if tokenizer is not None:
+            tokenizer.save_pretrained(out)
+        if stats is not None:
+            (out / "dataset_statistics.json").write_text(json.dumps(stats, indent=2))
+        return out
+
+    @classmethod
+    def load(cls, ckpt_dir: str | Path, dtype: torch.dtype = torch.float32) -> "TwinPolicy":
+        from safetensors.torch import load_file
+        from transformers import LlamaForCausalLM
+        d = Path(ckpt_dir)
+        meta = json.loads((d / "config.json").read_text())
+        if meta.get("model_type") != "ecot-twin":
+            raise ValueError(f"{d}: not an ecot-twin checkpoint (model_type {meta.get('model_type')!r})")
+        model = cls(TwinConfig(**meta["twin"]))
+        state = load_file(str(d / "vision.safetensors"))
+        model.vision.load_state_dict({k[7:]: v for k, v in state.items() if k.startswith("vision.")})
+        model.projector.load_state_dict({k[10:]: v for k, v in state.items()
+                                         if k.startswith("projector.")})
+        model.llm = LlamaForCausalLM.from_pretrained(d / "llm", local_files_only=True, dtype=dtype)
+        return model.to(dtype).eval()
+
+
+def preprocess(rgb_uint8, dtype=torch.float32) -> torch.Tensor:
+    """HxWx3 uint8 (already 224x224) -> [1, 3, H, W] normalised."""
+    x = torch.as_tensor(rgb_uint8).permute(2, 0, 1).unsqueeze(0).to(dtype) / 255.0
+    return (x - IMAGE_MEAN) / IMAGE_STD

@@ -1,0 +1,120 @@
+"""The scheduler seam: `step(obs) -> Decision` over one engine; `reset()` forgets cached reasoning.
+
+Traces are kept as token ids per tag, never re-tokenised: request i of a step is
+`prefix + tag_1 r_1 ... tag_{i-1} r_{i-1} + tag_i`, which is a prefix of every later request, so
+the engine's prefix cache serves the shared part.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import ecot
+from ..actions import ACTION_DIM
+from ..budget import NATURAL_CAP_TOKENS, Budget
+from ..ecot import StepStats
+from ..engines.base import GenRequest, GenResult
+
+Steps = list[tuple[str, list[int]]]  # [(tag, content ids)], reasoning tags only
+
+
+@dataclass(frozen=True)
+class Observation:
+    rgb224: np.ndarray   # 224x224x3 uint8
+    instruction: str
+    t: int               # control step index within the episode (budget lengths key on it)
+
+
+@dataclass
+class Decision:
+    action_ids: list[int]
+    steps: Steps
+    stats: list[StepStats]
+    latency_ms: float
+    tokens_generated: int
+    tokens_processed: int
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def cache_hit_tokens(self) -> int:
+        return sum(s.cache_hit_tokens for s in self.stats)
+
+
+class Scheduler(ABC):
+    name: str = ""
+    quantize: str = ""  # the model this mode needs: "" or "int8"
+
+    def __init__(self, engine, budget: Budget | None = None):
+        self.engine, self.policy, self.budget = engine, engine.policy, budget
+        self.order = tuple(t for t in self.policy.order if t != ecot.ACTION)
+
+    @abstractmethod
+    def _step(self, ctx: "Ctx") -> tuple[list[int], Steps, list[StepStats], dict]:
+        ...
+
+    def step(self, obs: Observation) -> Decision:
+        t0, n0 = time.monotonic_ns(), self.engine.tokens_processed()
+        ctx = Ctx(self, obs)
+        action_ids, steps, stats, extra = self._step(ctx)
+        return Decision(action_ids, steps, stats, (time.monotonic_ns() - t0) / 1e6,
+                        sum(s.tokens_generated for s in stats),
+                        self.engine.tokens_processed() - n0, extra)
+
+    def reset(self) -> None:
+        """A new episode or instruction: forget cached reasoning."""
+
+    def close(self) -> None:
+        ...
+
+
+class Ctx:
+    """One control step's prompt material: the frame's prefix and the request builders."""
+
+    def __init__(self, sched: Scheduler, obs: Observation):
+        self.s, self.obs, self.policy = sched, obs, sched.policy
+        self.prefix = self.policy.prefix_ids(obs.instruction, self.policy.encode_image(obs.rgb224))
+
+    def tag_ids(self, tag: str) -> list[int]:
+        return list(self.policy.tag_ids[tag])
+
+    def ids_upto(self, steps: Steps, tag: str) -> list[int]:
+        """prefix + the steps before `tag` (in the checkpoint's order) + `tag`."""
+        ids = list(self.prefix)
+        for t, content in steps:
+            if t == tag:
+                break
+            ids += self.tag_ids(t) + content
+        return ids + self.tag_ids(tag)
+
+    def request(self, ids: list[int], tag: str) -> GenRequest:
+        if self.s.budget is not None:  # forced length: exactly this many tokens
+            return GenRequest(tuple(ids), self.s.budget.length(tag, self.obs.t), (), tag)
+        stops = (self.policy.eos_id,) if tag == ecot.ACTION else self.policy.stop_ids()
+        return GenRequest(tuple(ids), NATURAL_CAP_TOKENS[tag], stops, tag)
+
+    def content(self, result: GenResult) -> list[int]:
+        ids = list(result.ids)
+        if ids and self.s.budget is None and ids[-1] in self.policy.stop_ids():
+            ids.pop()
+        return ids
+
+    def stats(self, tag: str, result: GenResult, content: list[int]) -> StepStats:
+        text = "" if tag == ecot.ACTION else self.policy.decode(content)
+        return StepStats(tag, text, tokens_generated=len(result.ids),
+                         tokens_processed=result.prompt_len - result.cached_tokens + len(result.ids),
+                         ms=result.ms, cache_hit_tokens=result.cached_tokens)
+
+
+def action_of(policy, ids: list[int]) -> list[int]:
+    """The 7 action ids of an ACTION generation (EOS dropped first)."""
+    from ..actions import action_ids_from_generated
+    ids = list(ids) + [0] * max(0, ACTION_DIM - len(ids))  # a random model may stop early
+    return action_ids_from_generated(ids, {policy.eos_id})
+
+
+def steps_text(policy, steps: Steps) -> str:
+    return ecot.format_trace([(t, policy.decode(c)) for t, c in steps])

@@ -1,0 +1,91 @@
+"""`fast-exact`: the previous trace as a draft that the model verifies (prompt-lookup
+speculative decoding), so the trace is token for token what `ecot` produces under greedy decoding.
+
+Per tag, the draft is the previous step's content for that tag; after a rejection the draft
+re-aligns by prompt lookup (the longest recent n-gram of the new text found in the old one) or,
+failing that, by position. Each verification is one forward over pending + draft; accepted
+tokens cost no extra forward, so a stable trace costs a handful of forwards instead of one per
+token. The ends of steps follow `ecot` exactly: a budgeted step ends after its length, a natural
+one at the first stop id; then the scheduled tag is written.
+"""
+
+from __future__ import annotations
+
+from .. import ecot
+from ..ecot import StepStats
+from .base import Ctx, Scheduler, Steps, action_of
+
+DRAFT_TOKENS = 48   # longest draft per verification
+LOOKUP_NGRAM = 3    # n-gram length used to re-align a draft after a rejection
+
+
+def propose(out: list[int], prev: list[int], max_len: int) -> list[int]:
+    """The continuation of `out` found in `prev`: by n-gram lookup, else by position."""
+    for n in range(min(LOOKUP_NGRAM, len(out)), 0, -1):
+        tail = out[-n:]
+        for j in range(len(prev) - n, -1, -1):
+            if prev[j:j + n] == tail:
+                return prev[j + n:j + n + max_len]
+    return prev[len(out):len(out) + max_len]
+
+
+class FastExact(Scheduler):
+    name = "fast-exact"
+
+    def __init__(self, engine, budget=None, draft_tokens: int = DRAFT_TOKENS):
+        super().__init__(engine, budget)
+        self.draft_tokens = draft_tokens
+        self._prev: dict[str, list[int]] = {}
+
+    def reset(self) -> None:
+        self._prev = {}
+
+    def _limit(self, ctx: Ctx, tag: str) -> tuple[int, tuple[int, ...]]:
+        req = ctx.request([], tag)
+        return req.max_new_tokens, req.stop_ids
+
+    def _gen_step(self, session, ctx: Ctx, tag: str) -> tuple[list[int], int, int]:
+        """One tag's content, the cache left right after it; (content, forwards, accepted)."""
+        limit, stops = self._limit(ctx, tag)
+        prev, out, forwards, accepted = self._prev.get(tag, []), [], 0, 0
+        while True:
+            room = limit - len(out) - 1
+            draft = propose(out, prev, min(room, self.draft_tokens)) if room > 0 else []
+            emitted = session.advance(draft)
+            forwards, accepted = forwards + 1, accepted + len(emitted) - 1
+            for j, tok in enumerate(emitted):
+                if tok in stops and tag != ecot.ACTION:  # the stop id is not content
+                    session.rollback(len(emitted) - j)
+                    return out, forwards, accepted
+                out.append(tok)
+                if tok in stops or len(out) >= limit:
+                    session.rollback(len(emitted) - j - 1)
+                    return out, forwards, accepted
+
+    def _step(self, ctx: Ctx):
+        stats: list[StepStats] = []
+        steps: Steps = []
+        session = self.engine.greedy_session(ctx.prefix + ctx.tag_ids(self.order[0]))
+        tags = list(self.order) + [ecot.ACTION]
+        for k, tag in enumerate(tags):
+            n0, t0 = self.engine.tokens_processed(), _now()
+            out, forwards, accepted = self._gen_step(session, ctx, tag)
+            if k + 1 < len(tags):
+                session.force(ctx.tag_ids(tags[k + 1]))
+                steps.append((tag, out))
+            stats.append(StepStats(tag, "" if tag == ecot.ACTION else self.policy.decode(out),
+                                   tokens_generated=len(out),
+                                   tokens_processed=self.engine.tokens_processed() - n0,
+                                   ms=(_now() - t0) / 1e6, cache_hit_tokens=0,
+                                   extra={"forwards": forwards, "draft_accepted": accepted}))
+        self._prev = dict(steps)
+        self._prev[ecot.ACTION] = out
+        accepted = sum(s.extra["draft_accepted"] for s in stats)
+        return action_of(self.policy, out), steps, stats, {
+            "forwards": sum(s.extra["forwards"] for s in stats),
+            "draft_accept_rate": accepted / max(1, sum(s.tokens_generated for s in stats))}
+
+
+def _now() -> int:
+    import time
+    return time.monotonic_ns()

@@ -1,0 +1,111 @@
+"""Fast ECoT (Algorithms 1 and 2 of the paper).
+
+`fast`: N+1 concurrent requests; request i = prefix + previous trace up to tag i, then tag i;
+each stops at the next tag; one synchronisation; the new trace is the N answers, the action the
+last. The first step of an episode (no previous trace) runs the sequential trace.
+
+`fast-async`: the action request (cached reasoning R^c + ~8 tokens) is awaited alone; the N
+reasoning requests run in the background on the same engine and each updates R^c under a lock
+when it finishes. At most one refresh is in flight, so requests never pile up.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from .. import ecot
+from .base import Ctx, Scheduler, Steps, action_of
+from .sequential import run_action, run_steps
+
+
+def fan_out(ctx: Ctx, prev: Steps, tags) -> list:
+    """Submits one request per tag (each conditioned on `prev` up to it); returns the futures."""
+    reqs = [ctx.request(ctx.ids_upto(prev + [(ecot.ACTION, [])], tag), tag) for tag in tags]
+    return ctx.s.engine.submit(reqs)
+
+
+class Fast(Scheduler):
+    name = "fast"
+
+    def __init__(self, engine, budget=None):
+        super().__init__(engine, budget)
+        self._prev: Steps = []
+
+    def reset(self) -> None:
+        self._prev = []
+
+    def _step(self, ctx: Ctx):
+        stats: list = []
+        if not self._prev:
+            steps = run_steps(ctx, self.order, [], stats)
+            action = run_action(ctx, steps, stats)
+        else:
+            tags = list(self.order) + [ecot.ACTION]
+            results = [f.result() for f in fan_out(ctx, self._prev, tags)]  # synchronise
+            steps = []
+            for tag, res in zip(self.order, results):
+                content = ctx.content(res)
+                steps.append((tag, content))
+                stats.append(ctx.stats(tag, res, content))
+            stats.append(ctx.stats(ecot.ACTION, results[-1], results[-1].ids))
+            action = action_of(self.policy, results[-1].ids)
+        self._prev = steps
+        return action, steps, stats, {}
+
+
+class FastAsync(Scheduler):
+    name = "fast-async"
+
+    def __init__(self, engine, budget=None):
+        super().__init__(engine, budget)
+        self._lock = threading.Lock()
+        self._cache: Steps = []
+        self._inflight = 0
+        self._epoch = 0
+        self.refreshes = 0
+
+    def reset(self) -> None:
+        with self._lock:
+            self._cache, self._epoch = [], self._epoch + 1
+
+    def _update(self, i: int, ctx: Ctx, epoch: int, fut) -> None:
+        content = ctx.content(fut.result()) if fut.exception() is None else None
+        with self._lock:
+            if epoch == self._epoch and content is not None and i < len(self._cache):
+                self._cache[i] = (self._cache[i][0], content)
+            self._inflight -= 1
+            if self._inflight == 0:
+                self.refreshes += 1
+
+    def _step(self, ctx: Ctx):
+        stats: list = []
+        with self._lock:
+            cache, epoch, idle = list(self._cache), self._epoch, self._inflight == 0
+        if not cache:  # first step of an episode: the sequential trace fills R^c
+            steps = run_steps(ctx, self.order, [], stats)
+            with self._lock:
+                self._cache = list(steps)
+            return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
+        action_fut = fan_out(ctx, cache, [ecot.ACTION])[0]
+        if idle:
+            with self._lock:
+                self._inflight = len(self.order)
+            for i, fut in enumerate(fan_out(ctx, cache, self.order)):
+                fut.add_done_callback(lambda f, i=i: self._update(i, ctx, epoch, f))
+        res = action_fut.result()  # wait for the action only
+        stats.append(ctx.stats(ecot.ACTION, res, res.ids))
+        return action_of(self.policy, res.ids), cache, stats, {"refreshing": True,
+                                                                "refresh_started": idle}
+
+    def drain(self, timeout_s: float = 30.0) -> None:
+        """Waits for the background refresh (tests, benchmarks, shutdown)."""
+        import time
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                if self._inflight == 0:
+                    return
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.drain()
