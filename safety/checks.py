@@ -18,9 +18,9 @@ from .limits import SafetyLimits
 from .rotation import wrap_rotvec
 from .types import Clamp, MotionContext
 
-# Slack on every "is it within the cap" comparison (m, rad, m/s): a value a rounding error over
+# Slack on every "is it within the cap" comparison (m, rad; 1 pm): a value a rounding error over
 # its cap is not clamped again, which keeps the filter idempotent.
-TOL = 1e-9
+TOL = 1e-12
 
 
 class Rejected(Exception):

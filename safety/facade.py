@@ -105,7 +105,7 @@ class Safety:
             now = time.monotonic_ns() if now_ns is None else now_ns
             events = self.ladder.arm(now, confirmed, self.monitor.fault)
             self._queue(events)
-            ok = self.ladder.armed
+            ok = self.ladder.armed and not any(e.kind == "arm_refused" for e in events)
             return CommandResult(ok, self.ladder.state, self.ladder.reason if ok else
                                  (events[0].detail if events else self.ladder.reason))
 

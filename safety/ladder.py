@@ -71,10 +71,10 @@ class SafetyLadder:
     def arm(self, now_ns: int, confirmed: bool, blocker: str = "") -> list[SafetyDecisionEvent]:
         """Arm (and clear a latched e-stop) with the operator's confirmation, unless `blocker`
         says why the arm may not move now."""
-        if self.armed:
-            return []
         if confirmed is not True:
             return [_ev("arm_refused", "arming needs the operator's confirmation")]
+        if self.armed:
+            return []
         if blocker:
             return [_ev("arm_refused", f"cannot arm: {blocker}")]
         self.armed_at_ns = self._valid_at_ns = now_ns
