@@ -44,6 +44,7 @@ class Decision:
     requested: tuple = ()            # its delta as received (7,)
     sent: tuple = ()                 # the delta applied (7,), gripper as 0/1
     action_age_s: float = 0.0        # its age when applied
+    fault: str = ""                  # what is wrong with the arm state or pose now ("" if nothing)
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,7 @@ class Safety:
         self._gripper_open: bool | None = None
         self._toggle_ns: int | None = None
         self._last_target: Pose | None = None
+        self._fault = "no arm state seen yet"
         self.event_counts: dict[str, int] = {}
 
     # -- operator verbs ----------------------------------------------------------------------
@@ -103,7 +105,7 @@ class Safety:
         the first arm state). Actions captured before this moment are never applied."""
         with self._lock:
             now = time.monotonic_ns() if now_ns is None else now_ns
-            events = self.ladder.arm(now, confirmed, self.monitor.fault)
+            events = self.ladder.arm(now, confirmed, self._fault)
             self._queue(events)
             ok = self.ladder.armed and not any(e.kind == "arm_refused" for e in events)
             return CommandResult(ok, self.ladder.state, self.ladder.reason if ok else
@@ -140,6 +142,7 @@ class Safety:
                     step = measured_step(measured, MotionContext())
                 except Rejected as e:
                     fault = e.reason
+            self._fault = fault
             if fault:
                 self._queue(self.ladder.disarm(f"stop: {fault}"))
             self._queue(self.ladder.advance(now_ns))
@@ -157,10 +160,16 @@ class Safety:
 
     def _consider(self, now_ns, a: ActionInput, measured, hold_reason, clamps):
         """Apply `a` if it is new, fresh, valid and allowed; the (action, result, age) or None."""
+        if not (isinstance(a.stamp_ns, (int, np.integer)) and isinstance(a.seq, (int, np.integer))):
+            self._queue([SafetyDecisionEvent("rejected", f"action stamp {a.stamp_ns!r} / seq "
+                                             f"{a.seq!r} are not integers", check="ttl")])
+            self._queue(self.ladder.hold("rejected action"))
+            return None
         stamp = int(a.stamp_ns)
         if self._last_stamp_ns is not None and stamp <= self._last_stamp_ns:
             return None  # seen already (the executor passes the newest action every tick)
-        self._last_stamp_ns = stamp
+        if stamp <= now_ns + 1_000_000:  # a stamp from the future is not remembered: it would
+            self._last_stamp_ns = stamp  # hide every real action until the clock caught up
         ev = lambda kind, detail, check: self._queue([SafetyDecisionEvent(  # noqa: E731
             kind, f"action {a.seq}: {detail}", _safe_tuple(a.delta), (), check)])
         if not self.ladder.armed:
@@ -243,7 +252,7 @@ class Safety:
             extra = dict(action_seq=int(a.seq), requested=result.requested,
                          sent=_t(result.delta_sent), action_age_s=age_s)
         return Decision(kind, target, gripper, tuple(clamps), events, self.ladder.armed, state,
-                        self.ladder.reason, new, **extra)
+                        self.ladder.reason, new, fault=self._fault, **extra)
 
     def _hold_pose(self, now_ns, step, clamps) -> Pose:
         """Decelerate at the acceleration limits, toward the last accepted target and never past

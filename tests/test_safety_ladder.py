@@ -197,3 +197,38 @@ def test_restart_comes_up_disarmed():
 def test_policy_period_is_checked():
     with pytest.raises(ValueError):
         Safety(LIM, policy_period_s=0.0)
+
+
+def test_malformed_action_input_never_crashes_the_tick():
+    s = armed_safety()
+    for bad in (ActionInput(1, [0.0] * 7, float("nan"), 0.5), ActionInput("x", [0.0] * 7, 5, 0.5),
+                ActionInput(2, [0.0] * 7, 10 * MS, float("nan")),
+                ActionInput(3, [0.0] * 7, 900 * MS, 0.5)):  # stamped in the future
+        d = s.tick(20 * MS, HOME, OK, bad)
+        assert d.kind == "hold" and "rejected" in kinds(d)
+
+
+def test_decision_reports_the_current_fault():
+    s = armed_safety()
+    d = s.tick(10 * MS, HOME, ArmStateSummary("reflex", False, 1.0, "active"))
+    assert "reflex" in d.fault
+    bad = Pose(np.array([np.inf, 0, 0]), HOME.quat_xyzw)
+    d = s.tick(20 * MS, bad, OK)
+    assert "measured" in d.fault and not s.arm(True, now_ns=21 * MS).ok
+    assert s.tick(30 * MS, HOME, OK).fault == "" and s.arm(True, now_ns=31 * MS).ok
+
+
+def test_safety_imports_nothing_of_ours():
+    import subprocess
+    import sys
+    code = ("import sys, safety; bad = [m for m in sys.modules if m.split('.')[0] in "
+            "('agent', 'drivers', 'sim_twin', 'zenoh', 'torch', 'franka_node')]; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_a_future_stamp_does_not_block_later_actions():
+    s = armed_safety()
+    s.tick(20 * MS, HOME, OK, ActionInput(1, [0.0] * 7, 900 * MS, 0.5))
+    d = s.tick(40 * MS, HOME, OK, act(2, 30))
+    assert d.kind == "move" and d.action_seq == 2
