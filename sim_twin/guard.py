@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .wire import KIND_CARTESIAN, KIND_JOINTS, KIND_NAMES, TargetMsg
+from .wire import KIND_JOINTS, KIND_NAMES, TargetMsg
 
 UNIT_QUATERNION_TOLERANCE = 1e-3
 # The Panda's joint limits, rad (wire convention).

@@ -20,9 +20,9 @@ from typing import Callable
 import numpy as np
 
 from . import wire
-from .guard import GuardOptions, from_the_commander
+from .guard import Guard, GuardOptions, from_the_commander
 from .sim import READY_Q_RAD, TwinSim
-from .verbs import Reply, Verbs
+from .verbs import Counts, Verbs
 from .wire import ACQUIRED, ACTIVE, FAULTED, HOMING, IDLE, STOPPING  # noqa: F401 (re-exported)
 
 log = logging.getLogger("sim_twin.node")
@@ -42,13 +42,6 @@ class ArmParams:
     stop_after_ms: int = 2000
     joint_budget_fraction: float = 0.2
     guard: GuardOptions = field(default_factory=GuardOptions)
-
-
-@dataclass
-class Counts:
-    accepted: int = 0
-    refused: int = 0
-    dropped: int = 0
 
 
 class ArmMachine(Verbs):
@@ -95,15 +88,20 @@ class ArmMachine(Verbs):
         next_tick = time.monotonic_ns()
         while not stopping.is_set():
             now = time.monotonic_ns()
-            if now >= next_tick:
-                self.tick()
-                next_tick = max(next_tick + period_ns, now)
-                continue
             try:
-                event = self._queue.get(timeout=(next_tick - now) * 1e-9)
-            except queue.Empty:
-                continue
-            self._batch(event)
+                if now >= next_tick:
+                    self.tick()
+                    next_tick = max(next_tick + period_ns, now)
+                    continue
+                try:
+                    event = self._queue.get(timeout=(next_tick - now) * 1e-9)
+                except queue.Empty:
+                    continue
+                self._batch(event)
+            except Exception:  # a bug must fault the arm, not kill the thread that publishes it
+                log.exception("arm %s: the arm thread failed; Faulted", self.params.name)
+                self.sim.end_session()
+                self.guard, self.phase = None, FAULTED
         self._end_session("shutdown", "shutting down")
         while not self._queue.empty():
             event = self._queue.get_nowait()

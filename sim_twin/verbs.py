@@ -7,6 +7,7 @@ import json
 import logging
 import threading
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -21,6 +22,14 @@ log = logging.getLogger("sim_twin.node")
 HOME_SPEED_RANGE = (0.05, 0.5)
 SETTLE_MAX_S, SETTLE_MIN_S = 2.0, 0.05  # the library's stop settle: about 0.3 s, at most 5 s
 Reply = Callable[[bytes], None]
+
+
+@dataclass
+class Counts:
+    """Targets since enable, as `StateMsg` carries them."""
+    accepted: int = 0
+    refused: int = 0
+    dropped: int = 0
 
 
 class Verbs:
