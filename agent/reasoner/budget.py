@@ -6,6 +6,7 @@ nothing about real traces. With a `Budget`, every step generates exactly `length
 (control step, tag) from a seeded uniform over ECoT's observed range (Fast ECoT Fig. 2b, Bridge V2
 with the Llama-2 tokenizer: object grounding can exceed 120 tokens, gripper commands stay under
 20), so every mode sees the same lengths at the same control step.
+High-level steps keep their length across an episode, as their text does.
 """
 
 from __future__ import annotations
@@ -40,7 +41,10 @@ class Budget:
     ranges: dict[str, tuple[int, int]] = field(default_factory=lambda: dict(ECOT_STEP_TOKENS))
 
     def length(self, tag: str, t: int) -> int:
+        """High-level steps keep one length per episode (their text rarely changes, paper
+        Fig. 2a); low-level steps draw a new length every control step."""
         lo, hi = self.ranges[tag]
+        t = -1 if tag in ecot.HIGH_LEVEL else t
         return random.Random(zlib.crc32(f"{self.seed}:{t}:{tag}".encode())).randint(lo, hi)
 
     def mean_trace_tokens(self) -> float:

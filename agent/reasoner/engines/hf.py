@@ -28,6 +28,13 @@ def _quiet_transformers() -> None:
     tlog.set_verbosity_error()
 
 
+def set_cpu_threads(policy, n: int) -> None:
+    """Intra-op threads on CPU. A small decoder is op-overhead bound: one thread decodes faster
+    than two on 2 cores (3.4 vs 5.5 ms per token, measured) and leaves a core to the bus."""
+    if n > 0 and policy.lm.device.type == "cpu":
+        torch.set_num_threads(n)
+
+
 class HFGreedySession(GreedySession):
     """A DynamicCache-backed greedy sequence: each `advance` is one forward over pending + draft."""
 
@@ -74,8 +81,9 @@ class ContinuousEngine(Engine):
     name = "transformers"
 
     def __init__(self, policy, num_blocks: int = 1024, page_size: int = 16,
-                 max_batch_tokens: int = 2048, prefix_sharing: bool = True):
+                 max_batch_tokens: int = 2048, prefix_sharing: bool = True, cpu_threads: int = 1):
         super().__init__(policy)
+        set_cpu_threads(policy, cpu_threads)
         from transformers import GenerationConfig
         from transformers.generation.configuration_utils import ContinuousBatchingConfig
         _quiet_transformers()
@@ -163,8 +171,9 @@ class StaticEngine(Engine):
     """Each submission is one left-padded batch; rows are trimmed to their own stop/budget."""
     name = "transformers-static"
 
-    def __init__(self, policy, **_):
+    def __init__(self, policy, cpu_threads: int = 1, **_):
         super().__init__(policy)
+        set_cpu_threads(policy, cpu_threads)
         _quiet_transformers()
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="static-batch")
         self._session_lock = threading.Lock()

@@ -48,10 +48,13 @@ class FastExact(Scheduler):
         """One tag's content, the cache left right after it; (content, forwards, accepted)."""
         limit, stops = self._limit(ctx, tag)
         prev, out, forwards, accepted = self._prev.get(tag, []), [], 0, 0
+        k = self.draft_tokens  # adaptive: full after a full accept, short after a rejection
         while True:
-            room = limit - len(out) - 1
-            draft = propose(out, prev, min(room, self.draft_tokens)) if room > 0 else []
+            room = min(limit - len(out) - 1, k)
+            # The pending greedy token comes first; the draft is what follows it in `prev`.
+            draft = propose(out + [session.pending], prev, room) if room > 0 else []
             emitted = session.advance(draft)
+            k = self.draft_tokens if len(emitted) - 1 == len(draft) else len(emitted)
             forwards, accepted = forwards + 1, accepted + len(emitted) - 1
             for j, tok in enumerate(emitted):
                 if tok in stops and tag != ecot.ACTION:  # the stop id is not content

@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 
 from .. import ecot
+from ..engines.base import GenRequest
 from .base import Ctx, Scheduler, Steps, action_of
 from .sequential import run_action, run_steps
 
@@ -24,11 +25,21 @@ def fan_out(ctx: Ctx, prev: Steps, tags) -> list:
     return ctx.s.engine.submit(reqs)
 
 
+def warm_prefix(ctx: Ctx, prev: Steps) -> None:
+    """Prefills the ACTION prompt, of which every other request's prompt is a prefix, so that
+    the N+1 requests hit its cached blocks instead of each prefilling the shared context
+    (measured on CPU: ~2,300 -> ~600 prompt tokens per step)."""
+    ids = ctx.ids_upto(prev + [(ecot.ACTION, [])], ecot.ACTION)
+    # Two tokens: a request that ends with its prefill never marks its blocks shareable.
+    ctx.s.engine.generate([GenRequest(tuple(ids), 2, (), "prefill")])
+
+
 class Fast(Scheduler):
     name = "fast"
 
-    def __init__(self, engine, budget=None):
+    def __init__(self, engine, budget=None, warm: bool = True):
         super().__init__(engine, budget)
+        self.warm = warm
         self._prev: Steps = []
 
     def reset(self) -> None:
@@ -41,6 +52,8 @@ class Fast(Scheduler):
             action = run_action(ctx, steps, stats)
         else:
             tags = list(self.order) + [ecot.ACTION]
+            if self.warm:
+                warm_prefix(ctx, self._prev)
             results = [f.result() for f in fan_out(ctx, self._prev, tags)]  # synchronise
             steps = []
             for tag, res in zip(self.order, results):
@@ -56,8 +69,11 @@ class Fast(Scheduler):
 class FastAsync(Scheduler):
     name = "fast-async"
 
-    def __init__(self, engine, budget=None):
+    def __init__(self, engine, budget=None, action_first: bool = True):
         super().__init__(engine, budget)
+        # Submit the reasoning refresh right after the action returns (its prompts then hit the
+        # action prompt's cached blocks) rather than together with it (Algorithm 2 as written).
+        self.action_first = action_first
         self._lock = threading.Lock()
         self._cache: Steps = []
         self._inflight = 0
@@ -77,6 +93,15 @@ class FastAsync(Scheduler):
             if self._inflight == 0:
                 self.refreshes += 1
 
+    def _refresh(self, ctx: Ctx, cache: Steps, epoch: int, idle: bool) -> None:
+        """Starts the N reasoning requests on this frame unless a refresh is in flight."""
+        if not idle:
+            return
+        with self._lock:
+            self._inflight = len(self.order)
+        for i, fut in enumerate(fan_out(ctx, cache, self.order)):
+            fut.add_done_callback(lambda f, i=i: self._update(i, ctx, epoch, f))
+
     def _step(self, ctx: Ctx):
         stats: list = []
         with self._lock:
@@ -87,12 +112,11 @@ class FastAsync(Scheduler):
                 self._cache = list(steps)
             return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
         action_fut = fan_out(ctx, cache, [ecot.ACTION])[0]
-        if idle:
-            with self._lock:
-                self._inflight = len(self.order)
-            for i, fut in enumerate(fan_out(ctx, cache, self.order)):
-                fut.add_done_callback(lambda f, i=i: self._update(i, ctx, epoch, f))
+        if not self.action_first:
+            self._refresh(ctx, cache, epoch, idle)
         res = action_fut.result()  # wait for the action only
+        if self.action_first:  # the reasoning prompts are prefixes of the action's: cache hits
+            self._refresh(ctx, cache, epoch, idle)
         stats.append(ctx.stats(ecot.ACTION, res, res.ids))
         return action_of(self.policy, res.ids), cache, stats, {"refreshing": True,
                                                                 "refresh_started": idle}

@@ -1,0 +1,129 @@
+"""Every mode on the real transformers engine (continuous batching) and a tiny random twin."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("transformers")
+
+from agent.reasoner import ecot  # noqa: E402
+from agent.reasoner.budget import Budget  # noqa: E402
+from agent.reasoner.checkpoints import tiny_checkpoint  # noqa: E402
+from agent.reasoner.engines import make_engine  # noqa: E402
+from agent.reasoner.models.load import load_policy  # noqa: E402
+from agent.reasoner.schedulers import SCHEDULERS, Observation, make_scheduler  # noqa: E402
+
+INSTRUCTION = "put the carrot in the pot"
+# Short budgets keep the tests quick; the benchmark uses ECoT's real step lengths.
+SHORT = Budget(seed=1, ranges={t: (3, 6) for t in ecot.TAGS} | {ecot.ACTION: (8, 8)})
+
+
+def frames(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    out = []
+    for t in range(n):
+        f = base.copy()
+        f[100:130, 60 + 4 * t:90 + 4 * t] = (220, 40, 40)
+        out.append(f)
+    return out
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+
+
+@pytest.fixture(scope="module")
+def engine(ckpt):
+    eng = make_engine("transformers", load_policy(ckpt))
+    yield eng
+    eng.close()
+
+
+def run(sched, fs, budget=SHORT):
+    return [sched.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
+
+
+@pytest.mark.parametrize("mode", sorted(SCHEDULERS))
+def test_every_mode_decides(mode, engine, ckpt):
+    eng = engine
+    if SCHEDULERS[mode].quantize:
+        eng = make_engine("transformers", load_policy(ckpt, quantize=SCHEDULERS[mode].quantize))
+    try:
+        sched = make_scheduler(mode, eng, SHORT)
+        for d in run(sched, frames(3)):
+            assert len(d.action_ids) == 7
+            assert [t for t, _ in d.steps] == list(ecot.BRIDGE_ORDER[:-1])
+            assert d.tokens_generated > 0 and d.latency_ms > 0
+            assert d.stats[-1].tag == ecot.ACTION
+        sched.close()
+    finally:
+        if eng is not engine:
+            eng.close()
+
+
+@pytest.mark.parametrize("budget", [SHORT, None], ids=["forced", "natural"])
+def test_fast_exact_reproduces_ecot(engine, budget):
+    fs = frames(3)
+    ref = run(make_scheduler("ecot", engine, budget), fs)
+    got = run(make_scheduler("fast-exact", engine, budget), fs)
+    for a, b in zip(ref, got):
+        assert a.steps == b.steps
+        assert a.action_ids == b.action_ids
+
+
+def test_fast_is_n_plus_one_concurrent_requests(engine):
+    sched = make_scheduler("fast", engine, SHORT)
+    run(sched, frames(1))  # the first step has no previous trace: sequential
+    calls = []
+    submit = engine.submit
+
+    def spy(reqs):
+        calls.append(list(reqs))
+        return submit(reqs)
+
+    engine.submit = spy
+    try:
+        d = run(sched, frames(2))[1]
+    finally:
+        del engine.submit
+    fan = calls[-1]
+    assert len(fan) == len(ecot.BRIDGE_ORDER)  # N + 1, in one submission
+    tag_ids = {engine.policy.tag_ids[t][0] for t in ecot.TAGS}
+    for req, tag in zip(fan, ecot.BRIDGE_ORDER):
+        assert req.prompt_ids[-1] == engine.policy.tag_ids[tag][0]  # ends with its own tag
+        assert sum(1 for i in req.prompt_ids if i in tag_ids) == ecot.BRIDGE_ORDER.index(tag) + 1
+    assert fan[-1].prompt_ids[:len(fan[3].prompt_ids) - 1] == fan[3].prompt_ids[:-1]  # prefixes
+    assert sum(s.cache_hit_tokens for s in d.stats) > 0  # the shared prefix was served from cache
+
+
+def test_fast_async_answers_first_and_refreshes_in_background(engine):
+    sched = make_scheduler("fast-async", engine, SHORT)
+    fs = frames(3)
+    first = sched.step(Observation(fs[0], INSTRUCTION, 0))
+    assert first.tokens_generated > 8  # the whole trace, sequentially
+    second = sched.step(Observation(fs[1], INSTRUCTION, 1))
+    assert [s.tag for s in second.stats] == [ecot.ACTION]
+    assert second.steps == first.steps  # acted on the cached reasoning R^c
+    sched.drain()
+    assert sched.refreshes == 1
+    third = sched.step(Observation(fs[2], INSTRUCTION, 2))
+    assert third.steps != first.steps  # R^c was refreshed on frame 1
+    sched.drain()
+    sched.reset()
+    assert sched._cache == []
+
+
+def test_static_batching_same_tokens_more_work(engine, ckpt):
+    static = make_engine("transformers-static", engine.policy)
+    try:
+        for name, eng in (("continuous", engine), ("static", static)):
+            sched = make_scheduler("fast", eng, SHORT)
+            out = run(sched, frames(2))
+            if name == "continuous":
+                ref = out
+        assert [d.steps for d in out] == [d.steps for d in ref]
+        assert out[1].tokens_processed > ref[1].tokens_processed
+    finally:
+        static.close()
