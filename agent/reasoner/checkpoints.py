@@ -17,7 +17,7 @@ log = logging.getLogger("ecot.reasoner")
 
 SHIPPED_TWIN = Path(__file__).parent / "checkpoints" / "twin"
 TINY_LAYOUTS: dict[str, str] = {"tiny": "twin", "tiny-twin": "twin", "tiny-openvla": "openvla"}
-TINY_VERSION = "v1"  # bump when make_tiny changes what it writes
+TINY_VERSION = "v2"  # bump when make_tiny changes what it writes
 
 
 def default_cache_dir() -> Path:

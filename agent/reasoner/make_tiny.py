@@ -35,7 +35,9 @@ def make_twin(out: Path, seed: int = 0, init_std: float = 0.1) -> Path:
     tok = build_tokenizer()
     cfg = replace(TwinConfig(), vocab_size=len(tok), init_std=init_std)
     model = TwinPolicy(cfg).eval()
-    return model.save(out, tokenizer=tok, stats=stats_json("twin"))
+    out = model.save(out, tokenizer=tok, stats=stats_json("twin"))
+    _mark_random(out)
+    return out
 
 
 def make_openvla(out: Path, seed: int = 0, init_std: float = 0.1) -> Path:
@@ -58,7 +60,7 @@ def make_openvla(out: Path, seed: int = 0, init_std: float = 0.1) -> Path:
               "image_sizes": [224], "patch_px": twin.patch_px, "vision_width": twin.vision_width,
               "vision_layers": twin.vision_layers, "vision_heads": twin.vision_heads,
               "text_config": text, "n_action_bins": 256, "initializer_range": init_std,
-              "torch_dtype": "float32"}
+              "torch_dtype": "float32", "random_init": True}
     (out / "config.json").write_text(json.dumps(config, indent=2))
     _save_openvla_weights(out, config)
     tok.save_pretrained(out)
@@ -80,6 +82,13 @@ def _save_openvla_weights(out: Path, config: dict) -> None:
     model.save_pretrained(out, safe_serialization=True)
     # save_pretrained rewrites config.json: keep ours (auto_map, architectures) authoritative.
     (out / "config.json").write_text(json.dumps(config, indent=2))
+
+
+def _mark_random(out: Path) -> None:
+    """Random weights: the reasoner forces ECoT step lengths on such a checkpoint (budget.py)."""
+    meta = json.loads((out / "config.json").read_text())
+    meta["random_init"] = True
+    (out / "config.json").write_text(json.dumps(meta, indent=2))
 
 
 LAYOUTS = {"twin": make_twin, "openvla": make_openvla}

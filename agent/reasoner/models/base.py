@@ -106,6 +106,7 @@ class PolicyModel:
     tag_ids: dict[str, tuple[int, ...]] = field(default_factory=dict)
     images: ImageTable | None = None
     llm_dir: Path | None = None       # a plain Llama directory (vLLM prompt-embeds serving)
+    random_init: bool = False         # a tiny random checkpoint: step lengths are forced
 
     @property
     def bos_id(self) -> int:

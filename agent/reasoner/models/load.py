@@ -49,6 +49,7 @@ def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
     stats_file = ckpt / "dataset_statistics.json"
     policy.stats = load_stats(stats_file, unnorm_key) if stats_file.is_file() else None
     policy.tag_ids = tag_token_ids(policy.tokenizer)
+    policy.random_init = bool(json.loads((ckpt / "config.json").read_text()).get("random_init"))
     return policy
 
 

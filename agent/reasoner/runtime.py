@@ -1,0 +1,92 @@
+"""`Reasoner`: policy + engine + scheduler wired together; frames in, 7-DoF deltas out.
+
+Built in one place (`build_reasoner`) from the run config, so the worker, the benchmark and the
+tests share the object graph: load the policy, build the engine, then the mode's scheduler.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .actions import gripper_to_open01
+from .budget import Budget
+
+log = logging.getLogger("ecot.reasoner")
+
+
+@dataclass(frozen=True)
+class ReasonerSpec:
+    model: str                  # checkpoint dir, `twin` or `tiny`
+    engine: str = "transformers"
+    mode: str = "fast-async"
+    device: str = "cpu"
+    unnorm_key: str = ""
+    cache_dir: str = ""         # where `tiny` is generated ("" = ~/.cache/ecot-agent)
+    force_budget: bool | None = None  # None: forced ECoT step lengths iff random weights
+
+    @property
+    def dtype(self) -> str:
+        return "bfloat16" if self.device == "cuda" else "float32"
+
+
+class Reasoner:
+    def __init__(self, policy, engine, scheduler):
+        self.policy, self.engine, self.scheduler = policy, engine, scheduler
+
+    def decide(self, rgb224: np.ndarray, instruction: str, t: int):
+        """(delta7, decision): the un-normalised EE delta and what produced it."""
+        from .schedulers import Observation
+        d = self.scheduler.step(Observation(rgb224, instruction, t))
+        return to_delta(self.policy, d.action_ids), d
+
+    def policy_text(self, decision) -> str:
+        """The trace text of a decision (the reasoning the action was conditioned on)."""
+        from .schedulers.base import steps_text
+        return steps_text(self.policy, decision.steps) + " ACTION:"
+
+    def reset(self) -> None:
+        self.scheduler.reset()
+        self.engine.reset_prefix_cache()
+
+    def close(self) -> None:
+        self.scheduler.close()
+        self.engine.close()
+
+
+def to_delta(policy, action_ids: list[int]) -> tuple[float, ...]:
+    """7 action ids -> (dx, dy, dz m, droll, dpitch, dyaw rad, gripper [0, 1], 1 = open)."""
+    a = policy.actions.decode(action_ids)
+    if policy.stats is not None:
+        a = policy.stats.unnormalize(a)
+    a = np.asarray(a, dtype=float)
+    return tuple(float(x) for x in a[:6]) + (gripper_to_open01(a[6]),)
+
+
+def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
+    from .checkpoints import resolve_model
+    from .engines import make_engine
+    from .models.load import load_policy
+    from .schedulers import SCHEDULERS, make_scheduler
+    if spec.mode not in SCHEDULERS:
+        raise ValueError(f"policy.mode {spec.mode!r}: choose one of {sorted(SCHEDULERS)}")
+    if policy is None:
+        path = resolve_model(spec.model, spec.cache_dir or None)
+        quantize = SCHEDULERS[spec.mode].quantize
+        if quantize and spec.device == "cuda":
+            quantize = "bnb8"
+        policy = load_policy(path, spec.dtype, spec.device, spec.unnorm_key, quantize)
+    engine = engine or make_engine(spec.engine, policy)
+    force = policy.random_init if spec.force_budget is None else spec.force_budget
+    if force:
+        log.info("%s has random weights: forcing ECoT step lengths", policy.name)
+    return Reasoner(policy, engine, make_scheduler(spec.mode, engine, Budget() if force else None))
+
+
+def spec_from_config(cfg) -> ReasonerSpec:
+    p = cfg.policy
+    return ReasonerSpec(model=p.model, engine=p.engine, mode=p.mode, device=p.device,
+                        unnorm_key=p.unnorm_key, cache_dir=str(Path(cfg.logger.dir) / "cache"))

@@ -1,0 +1,138 @@
+"""The reasoning worker process: newest frame + instruction in, Action and Trace out.
+
+    python -m agent.reasoner.worker --config FILE
+
+Zenoh callbacks only store the newest color Frame and the Instruction; inference runs on its
+own thread, always on the newest frame (older ones are dropped, never queued), at most
+`policy.rate_hz` times a second, and skips a frame already older than `policy.action_ttl_s`.
+A new Instruction with `reset=True` or a new episode id clears the cached reasoning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+
+from ..bus.messages import Action, Frame, Instruction, Trace, now_ns
+from ..worker import WorkerContext, run_worker
+from .frames import Latest, to_rgb224
+
+log = logging.getLogger("ecot.reasoner.worker")
+
+
+class PolicyLoop:
+    """Inference thread: rate-limited, newest frame only, never blocks the bus callbacks."""
+
+    def __init__(self, ctx: WorkerContext, reasoner):
+        self.ctx, self.reasoner = ctx, reasoner
+        self.frames, self.instruction = Latest(), Latest()
+        self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
+        self.ttl_s = ctx.cfg.policy.action_ttl_s
+        self.mode = ctx.cfg.policy.mode
+        self.action_seq = self.trace_seq = 0
+        self.stale_drops = self.errors = 0
+        self._episode, self._t, self._instr_version = None, 0, 0
+        self._thread = threading.Thread(target=self._run, name="policy-infer", daemon=True)
+
+    def on_frame(self, msg: Frame, key: str) -> None:
+        if msg.encoding in ("jpeg", "rgb8"):
+            self.frames.put(msg)
+
+    def on_instruction(self, msg: Instruction, key: str) -> None:
+        self.instruction.put(msg)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def join(self, timeout_s: float) -> None:
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        seen, next_ns = 0, 0
+        while not self.ctx.stopping.is_set():
+            got = self.frames.take(seen, 0.1)
+            if got is None:
+                continue
+            frame, seen = got
+            wait_s = (next_ns - time.monotonic_ns()) / 1e9
+            if wait_s > 0 and self.ctx.stopping.wait(wait_s):
+                break
+            frame = self.frames.peek()  # the newest, after the rate wait
+            instr = self._instruction()
+            if instr is None:
+                continue
+            if (time.monotonic_ns() - frame.t_capture_mono_ns) / 1e9 > self.ttl_s:
+                self.stale_drops += 1
+                continue
+            next_ns = time.monotonic_ns() + self.period_ns
+            try:
+                self._infer(frame, instr)
+            except Exception:  # a bad frame or an engine error: count, log, keep serving
+                self.errors += 1
+                log.exception("policy: inference failed (%d so far)", self.errors)
+
+    def _instruction(self):
+        got = self.instruction.take(self._instr_version, 0)
+        if got is not None:
+            instr, self._instr_version = got
+            if instr.reset or instr.episode_id != self._episode:
+                self.reasoner.reset()
+                self._t = 0
+                log.info("policy: episode %s: %r (reasoning cache cleared)", instr.episode_id, instr.text)
+            self._episode = instr.episode_id
+        return self.instruction.peek()
+
+    def _infer(self, frame: Frame, instr: Instruction) -> None:
+        t_start = time.monotonic_ns()
+        rgb = to_rgb224(frame.encoding, frame.data, frame.width, frame.height)
+        delta, d = self.reasoner.decide(rgb, instr.text, self._t)
+        self._t += 1
+        t_ready, t_ready_wall = now_ns()
+        infer_ms = (t_ready - t_start) / 1e6
+        self.action_seq += 1
+        self.ctx.bus.publish(self.ctx.keys.action, Action(
+            seq=self.action_seq, episode_id=instr.episode_id, frame_seq=frame.seq, delta=delta,
+            t_capture_mono_ns=frame.t_capture_mono_ns, t_capture_wall_ns=frame.t_capture_wall_ns,
+            t_start_mono_ns=t_start, t_ready_mono_ns=t_ready, t_ready_wall_ns=t_ready_wall,
+            ttl_s=self.ttl_s, source=self.mode, infer_ms=infer_ms), express=True)
+        self.trace_seq += 1
+        text = self.reasoner.policy_text(d)
+        self.ctx.bus.publish(self.ctx.keys.trace, Trace(
+            seq=self.trace_seq, episode_id=instr.episode_id, frame_seq=frame.seq,
+            action_seq=self.action_seq, mode=self.mode, text=text,
+            steps=tuple(s.to_dict() for s in d.stats), t_start_mono_ns=t_start,
+            t_ready_mono_ns=t_ready, t_ready_wall_ns=t_ready_wall))
+
+
+def body(ctx: WorkerContext) -> None:
+    from .runtime import build_reasoner, spec_from_config
+    spec = spec_from_config(ctx.cfg)
+    log.info("policy: loading %s (%s engine, mode %s, %s)", spec.model, spec.engine, spec.mode,
+             spec.device)
+    reasoner = build_reasoner(spec)
+    try:
+        loop = PolicyLoop(ctx, reasoner)
+        ctx.bus.subscribe(ctx.keys.camera("color"), Frame, loop.on_frame)
+        ctx.bus.subscribe(ctx.keys.instruction, Instruction, loop.on_instruction)
+        loop.start()
+        ctx.ready()
+        while not ctx.stopping.wait(0.2):
+            pass
+        loop.join(timeout_s=30)
+        log.info("policy: stopped (%d actions, %d stale frames skipped, %d frames dropped, "
+                 "%d errors)", loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors)
+    finally:
+        reasoner.close()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="The ECoT reasoning worker.")
+    p.add_argument("--config", required=True, help="the run's YAML config")
+    args = p.parse_args(argv)
+    return run_worker("policy", args.config, body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,98 @@
+"""The reasoning worker as a process on real Zenoh (loopback), with a tiny random twin."""
+
+import io
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("transformers")
+
+from agent_harness import ROOT, write_config  # noqa: E402
+
+from agent.bus.keys import Keys  # noqa: E402
+from agent.bus.messages import Action, Frame, Instruction, Trace, now_ns  # noqa: E402
+from agent.bus.session import Bus, open_session  # noqa: E402
+from agent.config import load_config  # noqa: E402
+from agent.reasoner import ecot  # noqa: E402
+from agent.reasoner.checkpoints import tiny_checkpoint  # noqa: E402
+
+
+def jpeg(t: int) -> bytes:
+    from PIL import Image
+    img = np.full((480, 640, 3), 90, np.uint8)
+    img[200:260, 100 + 5 * t:160 + 5 * t] = (220, 40, 40)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=85)
+    return buf.getvalue()
+
+
+def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
+    ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
+                                          "mode": "fast-async", "rate_hz": 4.0,
+                                          "action_ttl_s": 2.0})
+    cfg = load_config(path)
+    keys = Keys(cfg.robot, cfg.camera.name)
+    actions, traces = [], []
+    with open_session(cfg.bus, listen_anchor=True) as session:
+        bus = Bus(session)
+        bus.subscribe(keys.action, Action, lambda m, k: actions.append((time.monotonic(), m)))
+        bus.subscribe(keys.trace, Trace, lambda m, k: traces.append(m))
+        proc = subprocess.Popen([sys.executable, "-m", "agent.reasoner.worker", "--config", str(path)],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        published, stop = {}, threading.Event()
+
+        def camera():
+            seq = 0
+            while not stop.wait(0.05):  # 20 fps: most frames must be dropped, none queued
+                seq += 1
+                mono, wall = now_ns()
+                published[seq] = mono
+                bus.publish(keys.camera("color"), Frame(seq, "front", mono, wall, 640, 480, "jpeg",
+                                                         jpeg(seq % 40)), drop=True)
+
+        cam = threading.Thread(target=camera, daemon=True)
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not actions:
+                bus.publish(keys.instruction, Instruction(1, "ep1", "Put the carrot in the pot",
+                                                          time.time_ns(), True))
+                if not cam.is_alive():
+                    cam.start()
+                time.sleep(0.5)
+            assert actions, "no action within 60 s"
+            time.sleep(3.0)
+            n_before = len(traces)
+            bus.publish(keys.instruction, Instruction(2, "ep2", "Open the drawer", time.time_ns(), True))
+            time.sleep(2.5)
+        finally:
+            stop.set()
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=60)
+        bus.close()
+    assert proc.returncode == 0, out
+    seqs = [a.seq for _, a in actions]
+    assert seqs == sorted(seqs) and len(actions) >= 4
+    for _, a in actions:
+        assert len(a.delta) == 7 and 0.0 <= a.delta[6] <= 1.0
+        assert all(abs(x) < 0.5 for x in a.delta[:6])
+        assert a.source == "fast-async" and a.ttl_s == 2.0 and a.infer_ms > 0
+        assert a.t_capture_mono_ns == published[a.frame_seq]
+        assert a.t_capture_mono_ns <= a.t_start_mono_ns < a.t_ready_mono_ns
+    times = [t for t, _ in actions[1:]]
+    assert (len(times) - 1) / (times[-1] - times[0]) <= 4.0 * 1.25  # at most rate_hz
+    frame_seqs = [a.frame_seq for _, a in actions]
+    assert frame_seqs[-1] - frame_seqs[0] > len(frame_seqs)  # newest frames, stale ones dropped
+    tr = traces[0]
+    assert [s["tag"] for s in tr.steps] == list(ecot.BRIDGE_ORDER)  # first step: whole trace
+    assert {"tokens_generated", "tokens_processed", "ms", "cache_hit_tokens", "text"} <= set(tr.steps[0])
+    assert [s["tag"] for s in traces[2].steps] == [ecot.ACTION]  # then: the action request only
+    assert tr.text.startswith("TASK:") and tr.text.endswith("ACTION:")
+    after = [t for t in traces[n_before:] if t.episode_id == "ep2"]
+    assert after and len(after[0].steps) == len(ecot.BRIDGE_ORDER)  # reset: cache cleared
