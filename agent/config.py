@@ -100,9 +100,19 @@ class TwinConfig:
     seed: int = 0
     # Run physics no faster than real time (the agent is real-time; tests may run faster).
     realtime: bool = True
+    # The node's translational `budget` (velocity, acceleration; norms). franka-node's default is
+    # [0.3, 0.5]; its README recommends 1.5 m/s^2 where stops must be short (0.275 s from full
+    # speed instead of 0.625 s). Configure the real node the same way (see docs/runbook.md); the
+    # safety layer's hold decelerates at safety.max_accel_mps2, which must not exceed this.
+    budget_velocity_mps: float = 0.3
+    budget_accel_mps2: float = 0.5
 
     def __post_init__(self):
         require(self.physics_hz >= 500, "twin.physics_hz", "must be at least 500 Hz")
+        require(0 < self.budget_velocity_mps <= 1.7, "twin.budget_velocity_mps",
+                "must be within (0, 1.7] m/s (Panda's limit)")
+        require(0 < self.budget_accel_mps2 <= 13.0, "twin.budget_accel_mps2",
+                "must be within (0, 13] m/s^2 (Panda's limit)")
         require(10 <= self.state_hz <= 1000, "twin.state_hz", "must be within 10..1000 Hz")
 
 
@@ -137,12 +147,6 @@ class ExecutorConfig:
     max_angular_velocity_radps: float = 0.8
     lead_m: float = 0.03
     angular_lead_rad: float = 0.15
-    # With no valid action for this long, the executor stops the session and disarms (deoxys
-    # and polymetis stop after about 1 s of silence). Raise it only for a slow reasoning mode.
-    stop_after_s: float = 1.0
-    # A hold aims at where the TCP can stop at this deceleration, per axis: franka-node's default
-    # translational budget is 0.5 m/s^2 as a norm, 0.29 per axis.
-    hold_decel_mps2: float = 0.29
     # Sim only: the supervisor arms the executor at each episode start (it is the operator).
     # A real arm is armed by a person with `ecot-agent arm`.
     arm_on_start: bool = False
@@ -156,10 +160,6 @@ class ExecutorConfig:
                 "must be within (0, 0.25] m/s (ISO 10218-1 reduced speed)")
         require(0 < self.max_angular_velocity_radps <= 2.5, "executor.max_angular_velocity_radps",
                 "must be within (0, 2.5] rad/s (Panda's rotational limit)")
-        require(0.05 <= self.hold_decel_mps2 <= 13.0, "executor.hold_decel_mps2",
-                "must be within 0.05..13 m/s^2 (Panda's translational limit)")
-        require(0.2 <= self.stop_after_s <= 10.0, "executor.stop_after_s",
-                "must be within 0.2..10 s")
         require(0 < self.lead_m < 0.05, "executor.lead_m",
                 "must be within (0, 0.05) m: under franka-node's max_lead")
         require(0 < self.gripper_open_width_m <= 0.08, "executor.gripper_open_width_m",
@@ -260,6 +260,10 @@ class AgentConfig:
         else:
             require(self.camera.driver == "twin", "camera.driver", "mode sim renders the camera: "
                     "set it to `twin`")
+            require(self.safety.max_accel_mps2 <= self.twin.budget_accel_mps2 + 1e-9,
+                    "safety.max_accel_mps2", f"{self.safety.max_accel_mps2} m/s^2 is above the "
+                    f"twin node's budget ({self.twin.budget_accel_mps2} m/s^2): a hold would "
+                    "overshoot; raise twin.budget_accel_mps2 or lower the safety limit")
 
 
 def load_config(path: str | Path) -> AgentConfig:

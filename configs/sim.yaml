@@ -18,6 +18,8 @@ twin:
   physics_hz: 1000
   state_hz: 100
   seed: 0
+  # franka-node's README value for short stops (its default is 0.5); see docs/runbook.md.
+  budget_accel_mps2: 1.5
 policy:
   kind: expert
   rate_hz: 5.0

@@ -111,6 +111,12 @@ class Safety:
             return CommandResult(ok, self.ladder.state, self.ladder.reason if ok else
                                  (events[0].detail if events else self.ladder.reason))
 
+    def hold(self, reason: str) -> CommandResult:
+        """Drop the current action now (the policy is gone, say): decelerate and hold, armed."""
+        with self._lock:
+            self._queue(self.ladder.hold(reason))
+            return CommandResult(True, self.ladder.state, self.ladder.reason)
+
     def disarm(self, reason: str = "operator") -> CommandResult:
         with self._lock:
             self._queue(self.ladder.disarm(reason))

@@ -60,6 +60,10 @@ class ImpedanceGains:
     translational_n_per_m: float = 750.0
     rotational_nm_per_rad: float = 15.0
     nullspace_nm_per_rad: float = 2.0
+    # The library's damping is 2*sqrt(k) (unit mass). The twin's joints lack the real arm's
+    # friction, and at the TCP's effective mass (about 3 kg) 2*sqrt(k) leaves it underdamped
+    # (ratio ~0.6: a stop bounced for 0.4 s). This scale brings the twin's settle near critical.
+    damping_scale: float = 1.8
     # The library's joint impedance (libfranka's joint_impedance example gains).
     joint_nm_per_rad: tuple = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
     joint_damping_nms_per_rad: tuple = (50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0)
@@ -220,11 +224,12 @@ def cartesian_torque(k: ArmKinematics, otg: CartesianOtg, q_null, gains: Impedan
     twist error, so the arm tracks a moving goal without a velocity lag), a nullspace pull
     toward `q_null`, gravity and Coriolis compensated."""
     kt, kr = gains.translational_n_per_m, gains.rotational_nm_per_rad
+    dt, dr = (2 * gains.damping_scale * math.sqrt(x) for x in (kt, kr))
     twist = k.jacobian @ k.dq
     e_rot = rotvec_between(k.quaternion, otg.quaternion)
     force = np.concatenate((
-        kt * (otg.position - k.position) + 2 * math.sqrt(kt) * (otg.velocity - twist[:3]),
-        kr * e_rot + 2 * math.sqrt(kr) * (otg.angular_velocity - twist[3:])))
+        kt * (otg.position - k.position) + dt * (otg.velocity - twist[:3]),
+        kr * e_rot + dr * (otg.angular_velocity - twist[3:])))
     tau = k.jacobian.T @ force
     kn = gains.nullspace_nm_per_rad
     j = k.jacobian

@@ -93,9 +93,12 @@ def run_twin(cfg, model, task, stopping, franka_session, bus, keys, camera: bool
     from .node import NodeServer
     from .services import (INFO_PERIOD_S, TWIN_STATE_HZ, ResetHandler, info_publisher,
                            publish_loop, state_publisher)
+    from .control import Budget
     from .sim import TwinSim
 
-    sim = TwinSim(model, task, cfg.twin.seed)
+    budget = Budget(velocity_mps=cfg.twin.budget_velocity_mps,
+                    acceleration_mps2=cfg.twin.budget_accel_mps2)
+    sim = TwinSim(model, task, cfg.twin.seed, budget=budget)
     machine = ArmMachine(ArmParams(name=cfg.arm.name, state_hz=cfg.twin.state_hz), sim)
     node = NodeServer(franka_session, machine)
     physics = PhysicsLoop(sim, realtime=cfg.twin.realtime)

@@ -97,3 +97,34 @@ class ArmWatcher:
 
     def close(self) -> None:
         self.node.close()
+
+
+class TwinWatcher:
+    """The twin's privileged state on the bus (20 Hz, published through a stop's settle too):
+    TCP position by monotonic time, for speeds the arm's own state cannot show."""
+
+    def __init__(self, config_path: Path):
+        from agent.bus.keys import Keys
+        from agent.bus.messages import TwinState
+        from agent.bus.session import Bus, open_session
+        from agent.config import load_config
+        cfg = load_config(config_path)
+        self.session = open_session(cfg.bus)
+        self.bus = Bus(self.session)
+        self._lock = threading.Lock()
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self.bus.subscribe(Keys(cfg.robot).twin_state, TwinState, self._on_state)
+
+    def _on_state(self, msg, key) -> None:
+        with self._lock:
+            self.samples.append((msg.t_mono_ns * 1e-9, np.array(msg.ee_pose[:3])))
+
+    def speed_series(self, since_s: float = 0.0) -> list[tuple[float, float]]:
+        with self._lock:
+            pts = [s for s in self.samples if s[0] >= since_s]
+        return [(t1, float(np.linalg.norm(p1 - p0) / (t1 - t0)))
+                for (t0, p0), (t1, p1) in zip(pts, pts[1:]) if t1 > t0]
+
+    def close(self) -> None:
+        self.bus.close()
+        self.session.close()

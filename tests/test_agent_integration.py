@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from agent_harness import (ArmWatcher, read_pids, run_agent, run_dirs, start_agent,
+from agent_harness import (ArmWatcher, TwinWatcher, read_pids, run_agent, run_dirs, start_agent,
                            write_config)
 
 pytest.importorskip("mujoco")
@@ -57,6 +57,7 @@ def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
             time.sleep(0.2)
         run_dir = run_dirs(tmp_path)[0]
         watcher = ArmWatcher(conf["arm"]["endpoint"], conf["arm"]["name"])
+        twin = TwinWatcher(cfg)
         while time.monotonic() < deadline and watcher.latest_speed() < 0.02:
             time.sleep(0.01)
         assert watcher.latest_speed() >= 0.02, "the arm never moved"
@@ -64,19 +65,20 @@ def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
         t_kill = time.monotonic()
         os.kill(pid, signal.SIGKILL)
         time.sleep(1.5)
-        series = watcher.speed_series(t_kill)
-        print("speed after kill:", [(round(t - t_kill, 3), round(v, 4)) for t, v in series][::4])
+        series = twin.speed_series(t_kill)  # the twin's own TCP, through the node's stop too
         still = next((t for t, v in series if v < 0.001), None)
         assert still is not None, f"never below 1 mm/s: {series[-5:]}"
         assert still - t_kill < 0.5, f"held after {still - t_kill:.3f} s"
+        # ...and stays held while the worker is away (its restart takes longer than this).
+        assert max(v for t, v in series if still < t < t_kill + 1.2) < 0.002
         # ...and stays held until the worker is back.
-        print("speed after kill:", [(round(t - t_kill, 3), round(v, 4)) for t, v in series][::5])
         while time.monotonic() < deadline and read_pids(run_dir)["policy"]["pid"] == pid:
             time.sleep(0.1)
         assert read_pids(run_dir)["policy"]["restarts"] == 1
     finally:
         if watcher is not None:
             watcher.close()
+            twin.close()
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=30)

@@ -1,26 +1,25 @@
-"""The executor's tick logic, against a fake arm (the real arm cannot run here; the full path
-over the twin is in tests/test_agent_integration.py)."""
+"""The executor's tick against a fake arm (the real arm cannot run here; the full path over the
+twin is in tests/test_agent_integration.py). The safety layer is the real one."""
 
 import numpy as np
 import pytest
 
 from agent.bus.messages import Action
 from agent.executor.arm import ArmReading
-from agent.executor.core import Executor, Outbox
-from safety import SafetyFilter, SafetyLimits
+from agent.executor.core import Executor
+from safety import Safety, SafetyLimits
 
 MS = 1_000_000
 
 
 class FakeArm:
-    """Stands in for FrankaArm: records goals, reports a fixed measured pose."""
+    """Stands in for FrankaArm: records goals, reports a fixed measured pose stamped `now`."""
 
     def __init__(self):
         self.engaged = False
         self.goals, self.gripper = [], []
         self.position = np.array([0.5, 0.0, 0.3])
-        self.mode, self.errors = "move", False
-        self.velocity = np.zeros(3)
+        self.mode, self.errors, self.now = "move", False, 0
         self.brakes = 0
 
     def engage(self):
@@ -29,13 +28,14 @@ class FakeArm:
     def disengage(self):
         self.engaged = False
 
-    def reading(self):
-        return ArmReading(self.position.copy(), np.array([1.0, 0, 0, 0]), 0.0, self.velocity.copy(),
-                          "active", self.mode, self.errors, 1.0, 1, 0, 0, 0.08)
-
     def brake(self):
         self.engaged = False
         self.brakes += 1
+
+    def reading(self):
+        return ArmReading(self.position.copy(), np.array([1.0, 0, 0, 0]), 0.0, np.zeros(3),
+                          "active" if self.engaged else "acquired", self.mode, self.errors, 1.0,
+                          1, self.now, self.now, 0.08)
 
     def set_goal(self, p, q):
         self.goals.append((np.array(p), np.array(q)))
@@ -44,130 +44,151 @@ class FakeArm:
         self.gripper.append(open_)
 
 
-def act(seq, t_ready, delta=(0.01, 0, 0, 0, 0, 0, 1.0), episode="e1"):
+def act(seq, t_capture, delta=(0.01, 0, 0, 0, 0, 0, 1.0), episode="e1"):
     return Action(seq=seq, episode_id=episode, frame_seq=seq, delta=tuple(delta),
-                  t_capture_mono_ns=t_ready - 50 * MS, t_capture_wall_ns=0, t_start_mono_ns=t_ready,
-                  t_ready_mono_ns=t_ready, t_ready_wall_ns=0, ttl_s=0.5, source="test")
+                  t_capture_mono_ns=t_capture, t_capture_wall_ns=0, t_start_mono_ns=t_capture,
+                  t_ready_mono_ns=t_capture, t_ready_wall_ns=0, ttl_s=0.5, source="test")
+
+
+def tick(ex, t):
+    ex.arm.now = t
+    return ex.tick(t)
+
+
+def offer(ex, action, t):
+    ex.offer(action, t, 0)
 
 
 @pytest.fixture
 def ex():
-    e = Executor(FakeArm(), SafetyFilter(SafetyLimits()), action_ttl_s=0.5, stop_after_s=1.0)
+    e = Executor(FakeArm(), Safety(SafetyLimits(), policy_period_s=0.2))
     e.set_episode("e1")
     return e
 
 
-def armed(ex, now=0):
-    assert ex.arm_request(True, now, Outbox()) == ""
+def armed(ex, t=1 * MS):
+    tick(ex, t)  # the safety layer arms only after it has seen the arm's state
+    assert ex.arm_request(True, t) == ""
+    tick(ex, t + 1)
     return ex
 
 
 def test_starts_disarmed_and_ignores_actions(ex):
     assert ex.state == "disarmed"
-    ex.offer(act(1, 0), 0)
-    out = ex.tick(1 * MS)
-    assert not out.commands and not ex.arm.goals
+    offer(ex, act(1, 0), 0)
+    out = tick(ex, 1 * MS)
+    assert not out.commands and not ex.arm.goals and not ex.arm.engaged
 
 
 def test_arming_needs_confirmation(ex):
-    assert "confirmation" in ex.arm_request(False, 0, Outbox())
-    assert ex.state == "disarmed"
+    tick(ex, 1 * MS)
+    assert "confirmation" in ex.arm_request(False, 1 * MS)
+    assert not ex.arm.engaged
 
 
 def test_action_moves_to_measured_plus_delta(ex):
     armed(ex)
-    ex.offer(act(1, 10 * MS), 10 * MS)
-    out = ex.tick(20 * MS)
-    assert ex.state == "moving"
-    assert out.commands[0].kind == "move"
-    np.testing.assert_allclose(ex.arm.goals[-1][0], [0.51, 0.0, 0.3])
+    offer(ex, act(1, 10 * MS), 10 * MS)
+    out = tick(ex, 20 * MS)
+    assert ex.state == "moving" and ex.arm.engaged
+    moves = [c for c in out.commands if c.kind == "move"]
+    assert moves and moves[0].action_seq == 1
+    np.testing.assert_allclose(ex.arm.goals[-1][0], [0.51, 0.0, 0.3], atol=1e-9)
     assert ex.arm.gripper[-1] is True
 
 
-def test_big_step_is_clamped_and_reported(ex):
+def test_step_beyond_the_cap_is_clamped_and_reported(ex):
     armed(ex)
-    ex.offer(act(1, 0, delta=(0.5, 0, 0, 0, 0, 0, 0)), 0)
-    out = ex.tick(1 * MS)
+    offer(ex, act(1, 10 * MS, delta=(0.06, 0.0, 0, 0, 0, 0, 0)), 10 * MS)
+    out = tick(ex, 20 * MS)
     dx = ex.arm.goals[-1][0] - ex.arm.position
-    assert 0 < dx[0] <= 0.05 + 1e-9 and abs(dx[1]) < 1e-9 and abs(dx[2]) < 1e-9
-    assert out.commands[0].clamps and out.commands[0].requested[0] == 0.5
-    assert any(e.kind.startswith("clamp.") for e in out.events)
+    assert 0 < dx[0] <= 0.05 + 1e-9
+    assert out.commands[-1].clamps and out.commands[-1].requested[0] == pytest.approx(0.06)
+    assert any(e.kind.startswith("clamp") for e in out.events)
+
+
+def test_wild_step_is_rejected_and_holds(ex):
+    armed(ex)
+    offer(ex, act(1, 10 * MS, delta=(0.5, 0, 0, 0, 0, 0, 0)), 10 * MS)
+    out = tick(ex, 20 * MS)
+    assert any(e.kind == "rejected" for e in out.events)
+    assert all(np.linalg.norm(g[0] - ex.arm.position) < 1e-9 for g in ex.arm.goals)
 
 
 def test_stale_action_is_not_applied(ex):
-    armed(ex)
-    ex.offer(act(1, 0), 0)
-    ex.tick(600 * MS)
-    assert ex.state == "holding" and ex.counters["stale_drops"] == 1
+    armed(ex, 100 * MS)
+    offer(ex, act(1, 101 * MS), 700 * MS)
+    out = tick(ex, 700 * MS)
+    assert ex.state != "moving" and any(e.kind == "stale" for e in out.events)
 
 
 def test_expired_action_holds_then_silence_stops(ex):
     armed(ex)
-    ex.offer(act(1, 0), 0)
-    ex.tick(1 * MS)
-    out = ex.tick(600 * MS)
-    assert ex.state == "holding" and out.commands[0].kind == "hold"
-    np.testing.assert_allclose(ex.arm.goals[-1][0], ex.arm.position)
-    ex.tick(1100 * MS)
-    assert ex.state == "stopped" and not ex.arm.engaged
+    offer(ex, act(1, 10 * MS), 10 * MS)
+    tick(ex, 20 * MS)
+    tick(ex, 700 * MS)
+    assert ex.state == "holding"
+    tick(ex, 1200 * MS)
+    assert ex.state == "disarmed" and not ex.arm.engaged
 
 
 def test_policy_lost_brakes_at_once_and_resumes_on_a_fresh_action(ex):
     armed(ex)
-    ex.offer(act(1, 0), 0)
-    ex.tick(1 * MS)
+    offer(ex, act(1, 10 * MS), 10 * MS)
+    tick(ex, 20 * MS)
     ex.policy_lost()
-    out = ex.tick(21 * MS)
-    assert ex.state == "holding" and out.commands[-1].kind == "hold"
-    assert ex.arm.brakes == 1 and not ex.arm.engaged
-    ex.tick(41 * MS)  # braked is not a node fault: still armed
+    out = tick(ex, 40 * MS)
+    assert ex.arm.brakes == 1 and not ex.arm.engaged and ex.state == "holding"
+    assert any(e.kind == "brake" for e in out.events)
+    tick(ex, 60 * MS)  # braked is ours, not the node's doing: still armed
     assert ex.state == "holding"
-    ex.offer(act(2, 50 * MS), 50 * MS)
-    out = ex.tick(60 * MS)
+    offer(ex, act(2, 70 * MS), 70 * MS)
+    out = tick(ex, 80 * MS)
     assert ex.arm.engaged and ex.state == "moving"
     assert any(e.kind == "resumed" for e in out.events)
 
 
-def test_hold_aims_at_the_stopping_point(ex):
-    armed(ex)
-    ex.offer(act(1, 0), 0)
-    ex.tick(1 * MS)
-    ex.arm.velocity = np.array([0.1, 0.0, 0.0])
-    ex.tick(600 * MS)
-    stop = ex.arm.goals[-1][0]
-    np.testing.assert_allclose(stop, [0.5 + 0.1 ** 2 / (2 * 0.29), 0.0, 0.3], atol=1e-9)
-
-
 def test_old_and_other_episode_actions_are_dropped(ex):
-    armed(ex)
-    ex.offer(act(5, 0), 0)
-    ex.offer(act(3, 0), 0)
-    ex.offer(act(9, 0, episode="old"), 0)
+    offer(ex, act(5, 0), 0)
+    offer(ex, act(3, 0), 0)
+    offer(ex, act(9, 0, episode="old"), 0)
     assert ex.counters["old_seq"] == 1 and ex.counters["other_episode"] == 1
 
 
-def test_nan_is_rejected_and_holds(ex):
+def test_nan_is_rejected(ex):
     armed(ex)
-    ex.offer(act(1, 0, delta=(np.nan, 0, 0, 0, 0, 0, 1)), 0)
-    out = ex.tick(1 * MS)
-    assert ex.counters["rejected"] == 1
+    offer(ex, act(1, 10 * MS, delta=(np.nan, 0, 0, 0, 0, 0, 1)), 10 * MS)
+    out = tick(ex, 20 * MS)
     assert any(e.kind == "rejected" for e in out.events)
     assert all(np.all(np.isfinite(g[0])) for g in ex.arm.goals)
 
 
-def test_reflex_stops(ex):
+def test_reflex_stops_and_disarms(ex):
     armed(ex)
     ex.arm.mode = "reflex"
-    ex.tick(1 * MS)
-    assert ex.state == "stopped" and "reflex" in ex.reason
+    tick(ex, 20 * MS)
+    assert ex.state == "disarmed" and not ex.arm.engaged and "reflex" in ex.reason
+
+
+def test_node_ending_the_session_disarms(ex):
+    armed(ex)
+    ex.arm.engaged = False  # the node's watchdog stopped it
+    tick(ex, 20 * MS)
+    tick(ex, 40 * MS)
+    assert ex.state == "disarmed" and "node ended" in ex.reason
 
 
 def test_estop_latches_until_armed(ex):
     armed(ex)
-    ex.disarm(1 * MS, Outbox(), "test", kind="estop")
+    ex.estop("test", "pytest")
+    tick(ex, 20 * MS)
     assert ex.state == "estop" and not ex.arm.engaged
-    ex.offer(act(1, 2 * MS), 2 * MS)
-    ex.tick(3 * MS)
+    offer(ex, act(1, 30 * MS), 30 * MS)
+    tick(ex, 40 * MS)
     assert not ex.arm.engaged
-    armed(ex, 4 * MS)
-    assert ex.state == "holding" and not ex.estopped
+    ex.disarm("not enough")
+    tick(ex, 50 * MS)
+    assert ex.state == "estop"
+    assert ex.arm_request(True, 55 * MS) == ""
+    tick(ex, 60 * MS)
+    assert ex.state == "armed" and ex.arm.engaged

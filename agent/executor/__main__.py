@@ -15,12 +15,12 @@ import time
 
 import zenoh
 
-from safety import SafetyFilter
+from safety import Safety
 
 from ..bus.messages import Action, EpisodeEvent, EStop
 from ..worker import WorkerContext, run_worker, worker_argv
 from .arm import ArmNotConnectedError, ArmSettings, FrankaArm
-from .core import Executor, Outbox
+from .core import Executor
 
 log = logging.getLogger("ecot.executor")
 
@@ -60,10 +60,10 @@ class ExecutorProcess:
 
     def wire(self) -> None:
         keys, bus, ex = self.ctx.keys, self.ctx.bus, self.ex
-        bus.subscribe(keys.action, Action, lambda m, k: ex.offer(m, time.monotonic_ns()))
+        bus.subscribe(keys.action, Action,
+                      lambda m, k: ex.offer(m, time.monotonic_ns(), time.time_ns()))
         bus.subscribe(keys.episode, EpisodeEvent, self._on_episode)
-        bus.subscribe(keys.estop, EStop, lambda m, k: self.requests.put(
-            ("estop", f"e-stop from {m.source}: {m.reason}", None)))
+        bus.subscribe(keys.estop, EStop, lambda m, k: ex.estop(m.reason, m.source))
         session = bus.session
         self._liveliness = session.liveliness().declare_subscriber(
             keys.health("policy"), self._on_policy_liveliness)
@@ -106,23 +106,19 @@ class ExecutorProcess:
             query.reply(query.key_expr, json.dumps(reply))
         return handler
 
-    def _serve_requests(self, now: int, out: Outbox) -> None:
+    def _serve_requests(self) -> list:
+        """Carries out the queued verbs; their answers go out after the tick that enacts them."""
+        answers = []
         while True:
             try:
                 verb, arg, done = self.requests.get_nowait()
             except queue.Empty:
-                return
-            error = ""
-            if verb == "arm":
-                error = self.ex.arm_request(arg, now, out)
-            elif verb == "estop":
-                self.ex.disarm(now, out, arg, kind="estop")
-            else:
-                self.ex.disarm(now, out, arg)
+                return answers
+            error = self.ex.arm_request(arg) if verb == "arm" else (self.ex.disarm(arg) or "")
             if done is not None:
-                done.put(error)
+                answers.append((done, error))
 
-    def _publish(self, out: Outbox) -> None:
+    def _publish(self, out) -> None:
         for c in out.commands:
             self.pub_command.put(c.encode())
         for e in out.events:
@@ -133,13 +129,11 @@ class ExecutorProcess:
         next_ns = time.monotonic_ns()
         next_status = next_ns
         while not self.ctx.stopping.is_set():
+            answers = self._serve_requests()
             now = time.monotonic_ns()
-            out = Outbox()
-            self._serve_requests(now, out)
-            tick = self.ex.tick(now)
-            out.commands += tick.commands
-            out.events += tick.events
-            self._publish(out)
+            self._publish(self.ex.tick(now))
+            for done, error in answers:
+                done.put(error)
             if now >= next_status:
                 self.pub_status.put(self.ex.status(now, self.ctx.bus.total_malformed()).encode())
                 next_status = now + STATUS_PERIOD_NS
@@ -152,9 +146,8 @@ class ExecutorProcess:
                 time.sleep(-late / 1e9)
 
     def shutdown(self) -> None:
-        out = Outbox()
-        self.ex.disarm(time.monotonic_ns(), out, "executor shutting down")
-        self._publish(out)
+        self.ex.disarm("executor shutting down")
+        self._publish(self.ex.tick(time.monotonic_ns()))
         for q in self._queryables:
             q.undeclare()
         self._liveliness.undeclare()
@@ -166,9 +159,7 @@ def body(ctx: WorkerContext) -> None:
     if not _connect(arm, ctx):
         return
     try:
-        ex = Executor(arm, SafetyFilter(cfg.safety), action_ttl_s=cfg.policy.action_ttl_s,
-                      stop_after_s=cfg.executor.stop_after_s,
-                      hold_decel_mps2=cfg.executor.hold_decel_mps2, hold_lead_m=cfg.executor.lead_m)
+        ex = Executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
         proc = ExecutorProcess(ctx, arm, ex)
         proc.wire()
         ctx.ready()

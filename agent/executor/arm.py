@@ -98,8 +98,9 @@ class FrankaArm:
         self._gripper_open = None
 
     def brake(self) -> None:
-        """Stops the session now, keeping the lease: the node decelerates in place (the
-        library's stop, about 0.3 s). `engage()` starts a new session."""
+        """Stops the session now and keeps the lease: the node decelerates in place from its own
+        trajectory state (the library's stop), the fastest exact stop there is. Blocks for the
+        node's settle (about 0.3 s). `engage()` starts a new session."""
         targets, self._targets = self._targets, None
         if targets is not None:
             try:

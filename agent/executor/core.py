@@ -1,10 +1,10 @@
 """`Executor`: one control tick at a time, no threads and no sockets of its own.
 
-Each `tick(now_ns)` takes the newest unexpired action, passes it through the safety filter
-against the measured pose and hands the safe goal to the arm. With no fresh action it holds
-(goal = measured pose); after `stop_after_s` without a valid action it stops and disarms.
-It starts disarmed; only `arm(confirmed=True)` engages the arm, and an e-stop latches until
-then. Everything it decides is returned as messages for the caller to publish.
+Each `tick(now_ns)` hands the newest action and the measured arm state to the safety layer
+(`safety.Safety`: filter, stale-action ladder, arm monitor, e-stop) and carries out its
+decision on the arm: stream the goal (move, hold), or stop the session (stop). It starts
+disarmed; `arm_request(confirmed=True)` arms. Everything decided comes back as messages for
+the caller to publish: a `Command` whenever the goal changes, a `SafetyEvent` per decision.
 """
 
 from __future__ import annotations
@@ -15,13 +15,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safety import Pose, SafetyFilter
+from safety import ActionInput, ArmStateSummary, Pose, Safety
 
 from ..bus.messages import Action, Command, ExecutorStatus, SafetyEvent, now_ns
 
 log = logging.getLogger("ecot.executor")
 
-STOPPING_MODES = ("reflex", "user_stopped")
+# Across hosts the monotonic clocks are unrelated: an action whose monotonic age is outside
+# this window is aged by the wall clocks instead.
+SAME_HOST_AGE_NS = 10_000_000_000
 
 
 @dataclass
@@ -31,94 +33,72 @@ class Outbox:
     events: list = field(default_factory=list)
 
 
-@dataclass
-class _Pending:
-    action: Action
-    received_mono_ns: int
-
-
 class Executor:
-    def __init__(self, arm, safety: SafetyFilter, *, action_ttl_s: float, stop_after_s: float,
-                 hold_decel_mps2: float = 0.29, hold_lead_m: float = 0.03):
+    def __init__(self, arm, safety: Safety):
         self.arm, self.safety = arm, safety
-        self.hold_decel_mps2, self.hold_lead_m = hold_decel_mps2, hold_lead_m
-        self.braked = False  # armed, the session stopped by a brake; re-enabled on a fresh action
-        self.ttl_ns = int(action_ttl_s * 1e9)
-        self.stop_after_ns = int(stop_after_s * 1e9)
         self._lock = threading.Lock()
-        self._pending: _Pending | None = None
+        self._newest: Action | None = None
+        self._stamp_ns = 0  # the newest action's capture time on this host's monotonic clock
         self._last_seq: dict[str, int] = {}
-        self.state, self.reason = "disarmed", "starts disarmed"
-        self.estopped = False
         self.episode_id = ""
-        self._applied: Action | None = None
-        self._applied_ns = 0
-        self._last_valid_ns = 0
-        self._hold_now = False
         self._cmd_seq = 0
-        self.counters = {"ticks": 0, "overruns": 0, "stale_drops": 0, "old_seq": 0,
-                         "other_episode": 0, "rejected": 0}
+        self._last: Action | None = None  # the action applied last
+        self.state, self.reason = safety.state_name, "starts disarmed"
+        self._brake_now = False
+        self.braked = False  # armed, session stopped by our brake; a fresh action resumes it
+        self.counters = {"ticks": 0, "overruns": 0, "old_seq": 0, "other_episode": 0,
+                         "engage_failures": 0}
 
     # -- inputs (any thread) -----------------------------------------------------------------
 
-    def offer(self, action: Action, received_mono_ns: int) -> None:
+    def offer(self, action: Action, now_mono: int, now_wall: int) -> None:
         """A new action from the bus; old or out-of-order sequence numbers are dropped."""
         with self._lock:
             if self.episode_id and action.episode_id != self.episode_id:
                 self.counters["other_episode"] += 1
                 return
-            last = self._last_seq.get(action.source, -1)
-            if action.seq <= last:
+            if action.seq <= self._last_seq.get(action.source, -1):
                 self.counters["old_seq"] += 1
                 return
             self._last_seq[action.source] = action.seq
-            self._pending = _Pending(action, received_mono_ns)
+            self._newest = action
+            age = now_mono - action.t_capture_mono_ns
+            if not 0 <= age <= SAME_HOST_AGE_NS:
+                age = max(0, now_wall - action.t_capture_wall_ns)
+            self._stamp_ns = now_mono - age
 
     def policy_lost(self) -> None:
-        """The policy's liveliness token went away: hold at once, without waiting for the TTL."""
+        """The policy's liveliness token went away: brake now, not at the TTL."""
+        self.safety.hold("policy lost")
         with self._lock:
-            self._hold_now = True
+            self._brake_now = True
 
     def set_episode(self, episode_id: str) -> None:
         with self._lock:
-            self.episode_id = episode_id
-            self._pending, self._applied = None, None
+            self.episode_id, self._newest = episode_id, None
             self._last_seq.clear()
 
-    # -- arming (the loop thread) ------------------------------------------------------------
+    # -- operator verbs (the loop thread) ----------------------------------------------------
 
-    def arm_request(self, confirmed: bool, now: int, out: Outbox) -> str:
-        """'' when armed, else the reason it was refused."""
-        if not confirmed:
-            return "arming needs the operator's confirmation"
-        if self.state not in ("disarmed", "stopped", "estop"):
-            return ""
+    def arm_request(self, confirmed: bool, now_ns: int | None = None) -> str:
+        """'' when armed, else the reason it was refused. Actions captured before `now_ns`
+        (default: now) are never applied."""
+        result = self.safety.arm(confirmed, now_ns)
+        if not result.ok:
+            return result.reason
         try:
             self.arm.engage()
         except Exception as e:  # the node refused: lease held, faulted, unreachable
+            self.counters["engage_failures"] += 1
+            self.safety.disarm(f"the arm refused a session: {e}")
             return f"the arm refused: {e}"
-        self.estopped, self.braked = False, False
-        self.state, self.reason = "holding", "armed by the operator"
-        self._last_valid_ns = now
-        self._pending, self._applied = None, None
-        self._hold(now, out, "armed")
-        out.events.append(self._event(now, "armed", "armed by the operator"))
         return ""
 
-    def disarm(self, now: int, out: Outbox, reason: str, kind: str = "disarmed") -> None:
-        if self.state in ("disarmed", "stopped", "estop") and not self.arm.engaged:
-            if kind == "estop":
-                self.state, self.reason, self.estopped = "estop", reason, True
-            return
-        if self.arm.engaged and self.state in ("moving", "holding"):
-            self._hold(now, out, reason)
-        self.arm.disengage()
-        self.braked = False
-        self.state = "estop" if kind == "estop" else ("stopped" if kind == "stop" else "disarmed")
-        self.estopped = self.estopped or kind == "estop"
-        self.reason = reason
-        out.events.append(self._event(now, kind, reason))
-        log.warning("executor: %s: %s", self.state, reason)
+    def disarm(self, reason: str) -> None:
+        self.safety.disarm(reason)
+
+    def estop(self, reason: str, source: str) -> None:
+        self.safety.estop(reason, source)
 
     # -- the tick ----------------------------------------------------------------------------
 
@@ -126,145 +106,117 @@ class Executor:
         out = Outbox()
         self.counters["ticks"] += 1
         reading = self.arm.reading()
-        if self.state in ("disarmed", "stopped", "estop"):
-            with self._lock:  # nothing queues while disarmed
-                self._pending = None
-            return out
-        if reading is None:
-            return out
-        problem = self._arm_problem(reading)
-        if problem:
-            self.disarm(now, out, problem, kind="stop")
-            return out
+        measured = summary = None
+        if reading is not None:
+            measured = Pose(reading.position_m, reading.quat_xyzw)
+            summary = ArmStateSummary(reading.robot_mode, reading.has_errors, reading.success_rate,
+                                      reading.phase, max(0.0, (now - reading.received_ns) / 1e9))
         with self._lock:
-            pending, self._pending = self._pending, None
-            hold_now, self._hold_now = self._hold_now, False
-        measured = Pose(reading.position_m, reading.quat_xyzw)
-        if pending is not None and not hold_now:
-            age = self._age_ns(pending, now)
-            if age > self.ttl_ns:
-                self.counters["stale_drops"] += 1
-            else:
-                self._apply(pending, age, measured, now, out)
+            a, stamp = self._newest, self._stamp_ns
+            brake, self._brake_now = self._brake_now, False
+        if brake and self.arm.engaged:
+            self.arm.brake()  # the node's own stop: exact deceleration from its trajectory
+            self.braked = True
+            out.events.append(self._event(now, _Ev("brake", "policy lost: the node stops in "
+                                                   "place, lease kept")))
+        action = None if a is None else ActionInput(a.seq, a.delta, stamp, a.ttl_s)
+        d = self.safety.tick(now, measured, summary, action)
+        self.state, self.reason = d.state_name, d.reason
+        out.events += [self._event(now, e) for e in d.events]
+        if d.kind == "stop":
+            if self.arm.engaged or self.braked:
+                self.arm.disengage()
+                self.braked = False
+                log.warning("executor: stopped the arm's session: %s", d.reason)
+            return out
+        if not self.arm.engaged:
+            if self.braked and d.kind == "move" and d.new_target:
+                if not self._resume(out, now):
+                    return out
+            elif self.braked:
+                return out  # braked and holding: nothing to stream
+            else:  # the node ended the session (its watchdog, a stop): never resume alone
+                if d.armed:
+                    phase = reading.phase if reading is not None else "unknown"
+                    self.safety.disarm(f"the node ended the arm's session (phase {phase})")
                 return out
-        self._hold_if_due(now, out, hold_now)
+        if d.gripper_open is not None:
+            self.arm.set_gripper(bool(d.gripper_open))
+        if d.new_target and d.target is not None:
+            self.arm.set_goal(d.target.position_m, d.target.quat_xyzw)
+            applied = a if (a is not None and d.action_seq == a.seq) else None
+            if applied is not None:
+                self._last = applied
+            out.commands.append(self._command(now, d, applied, measured))
         return out
 
-    def _arm_problem(self, r) -> str:
-        if not self.arm.engaged and not self.braked:
-            return f"the node ended the session (phase {r.phase}, mode {r.robot_mode})"
-        if r.robot_mode in STOPPING_MODES:
-            return f"robot mode {r.robot_mode}"
-        if r.has_errors:
-            return "the robot reports errors"
-        return ""
-
-    def _age_ns(self, p: _Pending, now: int) -> int:
-        """Age since the action was ready: its own stamp (same host), never less than the time
-        since it arrived (across hosts the monotonic clocks are unrelated)."""
-        since_ready = now - p.action.t_ready_mono_ns
-        since_arrival = now - p.received_mono_ns
-        return since_ready if 0 <= since_ready <= since_arrival + int(5e9) else since_arrival
-
-    def _apply(self, p: _Pending, age_ns: int, measured: Pose, now: int, out: Outbox) -> None:
-        a = p.action
-        result = self.safety.filter(a.delta, measured)
-        if not result.ok:
-            self.counters["rejected"] += 1
-            out.events.append(self._event(now, "rejected", result.reason, a.delta, ()))
-            self._hold_if_due(now, out, False)
-            return
-        if self.braked:
-            try:
-                self.arm.engage()
-            except Exception as e:  # the node refused a new session
-                self.disarm(now, out, f"could not resume after a brake: {e}", "stop")
-                return
-            self.braked = False
-            out.events.append(self._event(now, "resumed", "fresh action after a brake"))
-        self.arm.set_goal(result.target.position_m, result.target.quat_xyzw)
-        self.arm.set_gripper(bool(result.gripper_open))
-        self._applied, self._applied_ns, self._last_valid_ns = a, now, now
-        self.state, self.reason = "moving", ""
-        clamps = [{"check": c.check, "reason": c.reason, "requested": list(c.requested),
-                   "sent": list(c.sent)} for c in result.clamps]
-        for c in result.clamps:
-            out.events.append(self._event(now, f"clamp.{c.check}", c.reason, c.requested, c.sent))
-        out.commands.append(self._command(
-            now, "move", a, measured, result.target, bool(result.gripper_open),
-            tuple(result.delta_sent), clamps, age_ns / 1e6))
-
-    def _hold_if_due(self, now: int, out: Outbox, hold_now: bool) -> None:
-        if now - self._last_valid_ns > self.stop_after_ns:
-            self.disarm(now, out, f"no valid action for {self.stop_after_ns / 1e9:.1f} s", "stop")
-            return
-        if hold_now and self.arm.engaged:
-            # The policy is gone: the node's own stop decelerates in place, fastest and exact.
-            self._hold(now, out, "policy lost")
-            self.arm.brake()
-            self.braked = True
-            out.events.append(self._event(now, "brake", "policy lost: session stopped, lease kept"))
-            return
-        expired = self._applied is None or now - self._applied_ns > self.ttl_ns
-        if self.state == "moving" and expired:
-            self._hold(now, out, "action expired")
-            out.events.append(self._event(now, "hold", "action expired"))
-
-    def _hold(self, now: int, out: Outbox, why: str) -> None:
-        """Goal = where the TCP can stop from its measured velocity at `hold_decel_mps2`
-        (a goal behind a moving arm makes it overshoot and come back)."""
-        reading = self.arm.reading()
-        if reading is None or not self.arm.engaged:
-            return
-        v = np.asarray(reading.velocity_mps, dtype=float)
-        ahead = v * np.abs(v) / (2.0 * self.hold_decel_mps2)
-        n = float(np.linalg.norm(ahead))
-        if n > self.hold_lead_m:
-            ahead *= self.hold_lead_m / n
-        goal = Pose(reading.position_m + ahead, reading.quat_xyzw)
-        self.arm.set_goal(goal.position_m, goal.quat_xyzw)
-        self.state, self.reason = "holding", why
-        measured = Pose(reading.position_m, reading.quat_xyzw)
-        out.commands.append(self._command(now, "hold", None, measured, goal, None, (), [], 0.0))
+    def _resume(self, out: Outbox, now: int) -> bool:
+        try:
+            self.arm.engage()
+        except Exception as e:  # the node refused a new session
+            self.counters["engage_failures"] += 1
+            self.safety.disarm(f"could not resume after a brake: {e}")
+            return False
+        self.braked = False
+        out.events.append(self._event(now, _Ev("resumed", "fresh action after a brake")))
+        return True
 
     # -- messages ----------------------------------------------------------------------------
 
-    def _command(self, now, kind, action, measured, goal, gripper_open, sent_delta, clamps,
-                 age_ms) -> Command:
+    def _command(self, now, d, action: Action | None, measured: Pose | None) -> Command:
         self._cmd_seq += 1
         _, wall = now_ns()
+        clamps = tuple({"check": c.check, "reason": c.reason, "requested": list(c.requested),
+                        "sent": list(c.sent)} for c in d.clamps)
         return Command(
             seq=self._cmd_seq, episode_id=self.episode_id,
-            action_seq=action.seq if action is not None else -1, kind=kind,
-            requested=tuple(action.delta) if action is not None else (),
-            sent_delta=tuple(float(x) for x in sent_delta),
-            goal=_pose7(goal), measured=_pose7(measured),
-            gripper_open=bool(gripper_open) if gripper_open is not None else False,
-            clamps=tuple(clamps), action_age_ms=float(age_ms),
+            action_seq=action.seq if action is not None else -1, kind=d.kind,
+            requested=tuple(float(x) for x in d.requested) if action is not None else (),
+            sent_delta=tuple(float(x) for x in d.sent) if action is not None else (),
+            goal=_pose7(d.target), measured=_pose7(measured) if measured is not None else (),
+            gripper_open=bool(d.gripper_open), clamps=clamps,
+            action_age_ms=float(d.action_age_s) * 1e3 if action is not None else 0.0,
             t_capture_mono_ns=action.t_capture_mono_ns if action is not None else 0,
             t_sent_mono_ns=now, t_sent_wall_ns=wall)
 
-    def _event(self, now, kind, detail, requested=(), sent=()) -> SafetyEvent:
+    def _event(self, now, e) -> SafetyEvent:
         _, wall = now_ns()
-        return SafetyEvent(t_mono_ns=now, t_wall_ns=wall, kind=kind, detail=detail,
-                           source="executor", requested=tuple(float(x) for x in requested),
-                           sent=tuple(float(x) for x in sent))
+        kind = f"{e.kind}.{e.check}" if e.kind == "clamp" and e.check else e.kind
+        return SafetyEvent(t_mono_ns=now, t_wall_ns=wall, kind=kind, detail=e.detail,
+                           source="executor", requested=_floats(e.requested), sent=_floats(e.sent))
 
     def status(self, now: int, malformed: int) -> ExecutorStatus:
         r = self.arm.reading()
         _, wall = now_ns()
         c = self.counters
+        stale = self.safety.counts.get("event.stale", 0)
         return ExecutorStatus(
             t_mono_ns=now, t_wall_ns=wall, state=self.state,
-            armed=self.state in ("moving", "holding"), reason=self.reason,
+            armed=self.state in ("armed", "moving", "holding"), reason=self.reason,
             episode_id=self.episode_id,
-            last_action_seq=self._applied.seq if self._applied is not None else -1,
-            ticks=c["ticks"], overruns=c["overruns"], stale_drops=c["stale_drops"],
-            malformed=malformed,
+            last_action_seq=self._last.seq if self._last is not None else -1,
+            ticks=c["ticks"], overruns=c["overruns"], stale_drops=stale, malformed=malformed,
             ee_pose=_pose7(Pose(r.position_m, r.quat_xyzw)) if r is not None else (),
             ee_speed_mps=float(r.speed_mps) if r is not None else 0.0,
             gripper_width_m=float(r.gripper_width_m) if r is not None else 0.0)
 
 
+@dataclass(frozen=True)
+class _Ev:
+    """An executor event in the shape of the safety layer's."""
+    kind: str
+    detail: str
+    requested: tuple = ()
+    sent: tuple = ()
+    check: str = "executor"
+
+
 def _pose7(p: Pose) -> tuple:
     return tuple(float(x) for x in np.r_[p.position_m, p.quat_xyzw])
+
+
+def _floats(values) -> tuple:
+    try:
+        return tuple(float(x) for x in np.asarray(values, dtype=float).ravel())
+    except (TypeError, ValueError):
+        return ()
