@@ -75,8 +75,14 @@ class _Progress:
         self._tqdm, self.episodes, self.limit_s = tqdm, episodes, limit_s
         self.bar = None
         self.index = 0
+        self._shown = 0.0
+        self.enabled = sys.stderr.isatty()  # a log file gets the per-episode lines only
 
     def tick(self, elapsed_s: float, steps: int) -> None:
+        import time
+        if not self.enabled or time.monotonic() - self._shown < 0.25:
+            return
+        self._shown = time.monotonic()
         if self.bar is None:
             self.bar = self._tqdm(total=round(self.limit_s), unit="s", file=sys.stderr,
                                   desc=f"episode {self.index + 1}/{self.episodes}", leave=False,
