@@ -1,6 +1,6 @@
 """Engines: one interface (`base.Engine`), transformers and vLLM implementations.
 
-    ENGINES = {"transformers": ..., "transformers-static": ..., "vllm": ...}
+    ENGINES = {"transformers": ..., "transformers-static": ..., "vllm": ..., "vllm-offline": ...}
 `make_engine(name, policy, **opts)` builds one; the heavy modules are imported on demand.
 """
 
@@ -13,6 +13,7 @@ ENGINES: dict[str, tuple[str, str]] = {
     "transformers": ("agent.reasoner.engines.hf", "ContinuousEngine"),
     "transformers-static": ("agent.reasoner.engines.hf", "StaticEngine"),
     "vllm": ("agent.reasoner.engines.vllm_engine", "VllmEngine"),
+    "vllm-offline": ("agent.reasoner.engines.vllm_engine", "VllmOfflineEngine"),
 }
 
 

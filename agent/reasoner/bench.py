@@ -1,0 +1,196 @@
+"""Benchmark every mode in one process, on one engine, on the same frames.
+
+    python -m agent.reasoner.bench --model tiny --engine transformers --modes ecot,fast --steps 12
+    python -m agent.reasoner.bench ... --json
+
+Per mode: latency per control step (mean +- std, p50, p95), tokens generated and processed per
+step, speedup vs `ecot` measured in the same run; `fast-exact` also reports whether its traces
+and actions are identical to `ecot`'s. The first `--warmup` steps of each mode (the bootstrap
+trace of the fast modes) are run but not timed. With random weights each step's length is forced
+to ECoT's real step lengths (budget.py) so that latency reflects real traces.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+
+import numpy as np
+
+from .benchframes import load_frames
+from .budget import Budget
+
+ALL_MODES = "ecot,ecot-5step,ecot-async,ecot-quant,fast,fast-async,fast-exact"
+INSTRUCTION = "put the red block in the blue bowl"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="tiny", help="checkpoint dir, `twin` or `tiny`")
+    p.add_argument("--engine", default="transformers", choices=["transformers", "vllm"])
+    p.add_argument("--modes", default=ALL_MODES, help=f"comma list (default {ALL_MODES})")
+    p.add_argument("--steps", type=int, default=12, help="timed control steps per mode")
+    p.add_argument("--warmup", type=int, default=2, help="untimed steps first (bootstrap)")
+    p.add_argument("--frames", default="synthetic",
+                   help="synthetic | static | a directory of .png/.jpg frames")
+    p.add_argument("--budget", default="auto", choices=["auto", "on", "off"],
+                   help="force ECoT step lengths: auto = only for random weights")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--duration-s", type=float, default=0.0,
+                   help="soak: run the last mode this long and report RSS growth")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_mode(sched, frames, warmup: int) -> dict:
+    from .schedulers import Observation
+    decisions, lat = [], []
+    sched.reset()
+    for t, f in enumerate(frames):
+        d = sched.step(Observation(f, INSTRUCTION, t))
+        decisions.append(d)
+        if t >= warmup:
+            lat.append(d.latency_ms)
+    if hasattr(sched, "drain"):
+        sched.drain()
+    timed = decisions[warmup:]
+    return {"latency_ms": {"mean": float(np.mean(lat)), "std": float(np.std(lat)),
+                           "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))},
+            "tokens_generated": float(np.mean([d.tokens_generated for d in timed])),
+            "tokens_processed": float(np.mean([d.tokens_processed for d in timed])),
+            "cache_hit_tokens": float(np.mean([d.cache_hit_tokens for d in timed])),
+            "_decisions": decisions}
+
+
+def batching_contrast(policy, engine, frames, budget) -> dict:
+    """One fast step's N+1 requests on static (left-padded) vs continuous batching."""
+    from .engines import make_engine
+    from .schedulers import Observation, make_scheduler
+    from .schedulers.base import Ctx
+    from .schedulers.fast import fan_out
+    sched = make_scheduler("fast", engine, budget)
+    sched.step(Observation(frames[0], INSTRUCTION, 0))
+    out = {}
+    static = make_engine("transformers-static", policy)
+    try:
+        for name, eng in (("continuous", engine), ("static", static)):
+            sched.engine = eng
+            ctx = Ctx(sched, Observation(frames[1], INSTRUCTION, 1))
+            n0 = eng.tokens_processed()
+            res = [f.result() for f in fan_out(ctx, sched._prev, list(sched.order) + ["ACTION:"])]
+            lens = [len(r.ids) for r in res]
+            out[name] = {"tokens_processed": eng.tokens_processed() - n0,
+                         "decode_slots": (len(lens) * max(lens)) if name == "static" else sum(lens),
+                         "generated": sum(lens)}
+    finally:
+        static.close()
+    gen = out["continuous"]["generated"]
+    out["padding_waste_static"] = 1 - gen / out["static"]["decode_slots"]
+    return out
+
+
+def run(args) -> int:
+    from .runtime import ReasonerSpec, build_reasoner
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if "ecot" not in modes:
+        modes = ["ecot"] + modes
+    force = {"auto": None, "on": True, "off": False}[args.budget]
+    spec = ReasonerSpec(model=args.model, engine=args.engine, mode="ecot", device=args.device,
+                        force_budget=force)
+    base = build_reasoner(spec)
+    policy, engine = base.policy, base.engine
+    forced = base.scheduler.budget is not None
+    budget = Budget() if forced else None
+    frames = load_frames(args.frames, args.warmup + args.steps)
+    report = {"model": str(policy.ckpt_dir), "engine": args.engine, "frames": args.frames,
+              "steps": args.steps, "forced_step_lengths": forced, "modes": {}}
+    from .schedulers import SCHEDULERS, make_scheduler
+    for mode in modes:
+        rss0 = rss_mb()
+        if SCHEDULERS[mode].quantize:
+            r = build_reasoner(ReasonerSpec(model=str(policy.ckpt_dir), engine="transformers",
+                                            mode=mode, device=args.device, force_budget=forced))
+            res = run_mode(r.scheduler, frames, args.warmup)
+            r.close()
+        else:
+            sched = make_scheduler(mode, engine, budget)
+            res = run_mode(sched, frames, args.warmup)
+            sched.close()
+        res["rss_growth_mb"] = rss_mb() - rss0
+        report["modes"][mode] = res
+        print(f"# {mode}: {res['latency_ms']['mean']:.0f} ms", file=sys.stderr)
+    ref = report["modes"]["ecot"]
+    for mode, res in report["modes"].items():
+        res["speedup_vs_ecot"] = ref["latency_ms"]["mean"] / res["latency_ms"]["mean"]
+    if "fast-exact" in report["modes"]:
+        report["modes"]["fast-exact"]["identical_to_ecot"] = identical(
+            ref["_decisions"], report["modes"]["fast-exact"]["_decisions"])
+    if args.engine == "transformers":
+        report["batching"] = batching_contrast(policy, engine, frames, budget)
+    if args.duration_s > 0:
+        report["soak"] = soak(make_scheduler(modes[-1], engine, budget), frames, args.duration_s)
+    for res in report["modes"].values():
+        res.pop("_decisions")
+    base.close()
+    print(json.dumps(report, indent=2) if args.json else table(report))
+    return 0
+
+
+def identical(ref, got) -> bool:
+    return all(a.steps == b.steps and a.action_ids == b.action_ids for a, b in zip(ref, got))
+
+
+def soak(sched, frames, duration_s: float) -> dict:
+    """Runs one mode for `duration_s`; RSS sampled each minute (no growth = flat)."""
+    from .schedulers import Observation
+    t_end, t, samples, next_sample = time.monotonic() + duration_s, 0, [], 0.0
+    while time.monotonic() < t_end:
+        sched.step(Observation(frames[t % len(frames)], INSTRUCTION, t))
+        t += 1
+        if time.monotonic() >= next_sample:
+            samples.append(round(rss_mb(), 1))
+            next_sample = time.monotonic() + 60
+    sched.close()
+    return {"mode": sched.name, "steps": t, "rss_mb": samples,
+            "growth_mb_after_first_minute": samples[-1] - samples[min(1, len(samples) - 1)]}
+
+
+def table(report: dict) -> str:
+    rows = [f"model {report['model']}  engine {report['engine']}  frames {report['frames']}  "
+            f"steps {report['steps']}  forced step lengths {report['forced_step_lengths']}",
+            f"{'mode':<11} {'mean ± std ms':>16} {'p50':>7} {'p95':>7} {'gen/step':>9} "
+            f"{'proc/step':>10} {'hits/step':>10} {'speedup':>8}  notes"]
+    for mode, r in report["modes"].items():
+        lat = r["latency_ms"]
+        note = f"identical_to_ecot={r['identical_to_ecot']}" if "identical_to_ecot" in r else ""
+        rows.append(f"{mode:<11} {lat['mean']:>8.0f} ± {lat['std']:<5.0f} {lat['p50']:>7.0f} "
+                    f"{lat['p95']:>7.0f} {r['tokens_generated']:>9.0f} {r['tokens_processed']:>10.0f} "
+                    f"{r['cache_hit_tokens']:>10.0f} {r['speedup_vs_ecot']:>7.2f}x  {note}")
+    if "batching" in report:
+        b = report["batching"]
+        rows.append(f"one fast step, N+1 requests: decode slots static {b['static']['decode_slots']} "
+                    f"vs continuous {b['continuous']['decode_slots']} (padding waste "
+                    f"{100 * b['padding_waste_static']:.0f}%); tokens processed static "
+                    f"{b['static']['tokens_processed']} vs continuous {b['continuous']['tokens_processed']}")
+    if "soak" in report:
+        rows.append(f"soak {report['soak']}")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="Benchmark the reasoner's modes.")
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
