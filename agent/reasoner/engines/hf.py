@@ -81,7 +81,8 @@ class ContinuousEngine(Engine):
     name = "transformers"
 
     def __init__(self, policy, num_blocks: int = 1024, page_size: int = 16,
-                 max_batch_tokens: int = 2048, prefix_sharing: bool = True, cpu_threads: int = 1):
+                 max_batch_tokens: int = 2048, prefix_sharing: bool = True, cpu_threads: int = 1,
+                 use_cuda_graph: bool = False):
         super().__init__(policy)
         set_cpu_threads(policy, cpu_threads)
         from transformers import GenerationConfig
@@ -90,7 +91,9 @@ class ContinuousEngine(Engine):
         gen = GenerationConfig(max_new_tokens=64, do_sample=False, eos_token_id=-1)
         cbc = ContinuousBatchingConfig(num_blocks=num_blocks, page_size=page_size,
                                        max_batch_tokens=max_batch_tokens,
-                                       allow_block_sharing=prefix_sharing)
+                                       allow_block_sharing=prefix_sharing,
+                                       # the image lookup is data-dependent: no graph capture
+                                       use_cuda_graph=use_cuda_graph)
         self._mgr = policy.lm.init_continuous_batching(generation_config=gen,
                                                        continuous_batching_config=cbc)
         self._mgr.warmup()

@@ -52,9 +52,7 @@ class _Prompts:
     def __call__(self, req: GenRequest):
         if self.policy.layout == "twin":
             ids = torch.tensor(req.prompt_ids)
-            return {"prompt_embeds": self.policy.embedding(ids).to(torch.float32).contiguous()
-                    if self.policy.embedding.inner.weight.dtype == torch.float32
-                    else self.policy.embedding(ids)}
+            return {"prompt_embeds": self.policy.embedding.embed(ids).contiguous()}
         table = self.policy.images
         img = [i for i in req.prompt_ids if table.is_placeholder(i)]
         text = [i for i in req.prompt_ids if not table.is_placeholder(i)]
@@ -93,7 +91,7 @@ class VllmEngine(Engine):
         self._llm = self._call(self._make(AsyncLLM, args))
         self._ids = itertools.count()
         self._processed = 0
-        self._lock = threading.Lock()
+        self._lock, self._lock_session = threading.Lock(), threading.Lock()
 
     async def _make(self, cls, args):
         return cls.from_engine_args(args)
@@ -118,7 +116,13 @@ class VllmEngine(Engine):
 
     def tokens_processed(self) -> int:
         with self._lock:
-            return self._processed
+            return self._processed + self.policy.embedding.tokens_processed
+
+    def greedy_session(self, prompt_ids: list[int]):
+        """fast-exact's verifier runs on the in-process decoder (vLLM has no incremental
+        verify-a-draft call; the equality test pins both to the same greedy tokens)."""
+        from .hf import HFGreedySession
+        return HFGreedySession(self.policy.lm, prompt_ids, self._lock_session)
 
     def reset_prefix_cache(self) -> None:
         self._call(self._llm.reset_prefix_cache())

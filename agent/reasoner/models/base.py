@@ -82,6 +82,10 @@ class ImageAwareEmbedding(nn.Module):
     def forward(self, ids: torch.Tensor) -> torch.Tensor:
         with self._lock:
             self.tokens_processed += int(ids.numel())
+        return self.embed(ids)
+
+    def embed(self, ids: torch.Tensor) -> torch.Tensor:
+        """The embeddings of `ids` without counting them (prompt embeddings for vLLM)."""
         is_img = ids >= self.table.base_id
         out = self.inner(torch.where(is_img, torch.zeros_like(ids), ids))
         if bool(is_img.any()):
