@@ -102,10 +102,10 @@ class TwinConfig:
     realtime: bool = True
     # The node's translational `budget` (velocity, acceleration; norms). franka-node's default is
     # [0.3, 0.5]; its README recommends 1.5 m/s^2 where stops must be short (0.275 s from full
-    # speed instead of 0.625 s). Configure the real node the same way (see docs/runbook.md); the
+    # speed instead of 0.625 s); the twin uses that. Configure the real node the same way (see docs/runbook.md); the
     # safety layer's hold decelerates at safety.max_accel_mps2, which must not exceed this.
     budget_velocity_mps: float = 0.3
-    budget_accel_mps2: float = 0.5
+    budget_accel_mps2: float = 1.5
 
     def __post_init__(self):
         require(self.physics_hz >= 500, "twin.physics_hz", "must be at least 500 Hz")

@@ -40,10 +40,11 @@ policy:
 executor:
   rate_hz: 50.0
   max_velocity_mps: 0.25
-  stop_after_s: 1.0
   # Never true on a real arm: a person arms it with `ecot-agent arm`.
   arm_on_start: false
 safety:
+  # No valid action for this long: stop and disarm (deoxys, polymetis: about 1 s of silence).
+  stop_after_s: 1.0
   # MEASURE THIS CELL: the TCP box in the robot's base frame, clear of the table and fixtures.
   workspace_min_m: [0.30, -0.35, 0.02]
   workspace_max_m: [0.75, 0.35, 0.55]

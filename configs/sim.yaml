@@ -18,7 +18,8 @@ twin:
   physics_hz: 1000
   state_hz: 100
   seed: 0
-  # franka-node's README value for short stops (its default is 0.5); see docs/runbook.md.
+  # The twin node's trajectory budget: franka-node's README value for short stops (the node's
+  # own default is 0.5 m/s^2); configure the real node the same (docs/runbook.md).
   budget_accel_mps2: 1.5
 policy:
   kind: expert

@@ -88,31 +88,27 @@ def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
     assert proc.returncode is not None
 
 
-def test_port_in_use_is_one_clear_line(tmp_path):
-    cfg = write_config(tmp_path)
+def run_with_port_taken(tmp_path, section: str, key: str, timeout: float):
+    """`ecot-agent run` while something else listens on the port of `section.key`."""
     import yaml
-    conf = yaml.safe_load(cfg.read_text())
-    port = int(conf["bus"]["anchor"].rsplit(":", 1)[1])
+    cfg = write_config(tmp_path)
+    port = int(yaml.safe_load(cfg.read_text())[section][key].rsplit(":", 1)[1])
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
         s.listen()
-        done = run_agent("run", "--config", str(cfg), timeout=60)
+        done = run_agent("run", "--config", str(cfg), timeout=timeout)
     assert done.returncode != 0
-    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
-    assert len(lines) == 1 and "in use" in lines[0], done.stderr
     assert "Traceback" not in done.stderr
+    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
+    assert len(lines) == 1, done.stderr
+    return lines[0], port
+
+
+def test_port_in_use_is_one_clear_line(tmp_path):
+    line, _ = run_with_port_taken(tmp_path, "bus", "anchor", 60)
+    assert "in use" in line
 
 
 def test_twin_port_in_use_is_one_clear_line(tmp_path):
-    cfg = write_config(tmp_path)
-    import yaml
-    conf = yaml.safe_load(cfg.read_text())
-    port = int(conf["arm"]["endpoint"].rsplit(":", 1)[1])
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", port))
-        s.listen()
-        done = run_agent("run", "--config", str(cfg), timeout=120)
-    assert done.returncode != 0
-    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
-    assert len(lines) == 1 and "twin" in lines[0] and str(port) in lines[0], done.stderr
-    assert "Traceback" not in done.stderr
+    line, port = run_with_port_taken(tmp_path, "arm", "endpoint", 120)
+    assert "twin" in line and str(port) in line
