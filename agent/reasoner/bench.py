@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", default=ALL_MODES, help=f"comma list (default {ALL_MODES})")
     p.add_argument("--steps", type=int, default=12, help="timed control steps per mode")
     p.add_argument("--warmup", type=int, default=2, help="untimed steps first (bootstrap)")
+    p.add_argument("--rounds", type=int, default=2,
+                   help="run all modes this many times, alternating, and pool the timings "
+                        "(spreads a busy machine's noise over every mode)")
     p.add_argument("--frames", default="synthetic",
                    help="synthetic | static | a directory of .png/.jpg frames")
     p.add_argument("--budget", default="auto", choices=["auto", "on", "off"],
@@ -51,24 +54,27 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_mode(sched, frames, warmup: int) -> dict:
+def run_mode(sched, frames, warmup: int) -> list:
+    """One episode over `frames`: the decisions (the first `warmup` are not timed)."""
     from .schedulers import Observation
-    decisions, lat = [], []
+    decisions = []
     sched.reset()
     for t, f in enumerate(frames):
-        d = sched.step(Observation(f, INSTRUCTION, t))
-        decisions.append(d)
-        if t >= warmup:
-            lat.append(d.latency_ms)
+        decisions.append(sched.step(Observation(f, INSTRUCTION, t)))
     if hasattr(sched, "drain"):
         sched.drain()
-    timed = decisions[warmup:]
+    return decisions
+
+
+def summarize(episodes: list[list], warmup: int) -> dict:
+    timed = [d for ep in episodes for d in ep[warmup:]]
+    lat = [d.latency_ms for d in timed]
     return {"latency_ms": {"mean": float(np.mean(lat)), "std": float(np.std(lat)),
                            "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))},
             "tokens_generated": float(np.mean([d.tokens_generated for d in timed])),
             "tokens_processed": float(np.mean([d.tokens_processed for d in timed])),
             "cache_hit_tokens": float(np.mean([d.cache_hit_tokens for d in timed])),
-            "_decisions": decisions}
+            "_decisions": episodes[0]}
 
 
 def batching_contrast(policy, engine, frames, budget) -> dict:
@@ -114,20 +120,28 @@ def run(args) -> int:
     report = {"model": str(policy.ckpt_dir), "engine": args.engine, "frames": args.frames,
               "steps": args.steps, "forced_step_lengths": forced, "modes": {}}
     from .schedulers import SCHEDULERS, make_scheduler
+    episodes, quant = {m: [] for m in modes}, {}
+    rss0 = rss_mb()
+    for rnd in range(args.rounds):
+        for mode in modes:
+            if SCHEDULERS[mode].quantize:  # its own (quantised) model, on the transformers engine
+                if mode not in quant:
+                    quant[mode] = build_reasoner(ReasonerSpec(
+                        model=str(policy.ckpt_dir), engine="transformers", mode=mode,
+                        device=args.device, force_budget=forced))
+                sched = quant[mode].scheduler
+            else:
+                sched = make_scheduler(mode, engine, budget)
+            episodes[mode].append(run_mode(sched, frames, args.warmup))
+            if not SCHEDULERS[mode].quantize:
+                sched.close()
+            ms = np.mean([d.latency_ms for d in episodes[mode][-1][args.warmup:]])
+            print(f"# round {rnd + 1}: {mode}: {ms:.0f} ms", file=sys.stderr)
+    for r in quant.values():
+        r.close()
     for mode in modes:
-        rss0 = rss_mb()
-        if SCHEDULERS[mode].quantize:
-            r = build_reasoner(ReasonerSpec(model=str(policy.ckpt_dir), engine="transformers",
-                                            mode=mode, device=args.device, force_budget=forced))
-            res = run_mode(r.scheduler, frames, args.warmup)
-            r.close()
-        else:
-            sched = make_scheduler(mode, engine, budget)
-            res = run_mode(sched, frames, args.warmup)
-            sched.close()
-        res["rss_growth_mb"] = rss_mb() - rss0
-        report["modes"][mode] = res
-        print(f"# {mode}: {res['latency_ms']['mean']:.0f} ms", file=sys.stderr)
+        report["modes"][mode] = summarize(episodes[mode], args.warmup)
+    report["rss_growth_mb"] = rss_mb() - rss0
     ref = report["modes"]["ecot"]
     for mode, res in report["modes"].items():
         res["speedup_vs_ecot"] = ref["latency_ms"]["mean"] / res["latency_ms"]["mean"]

@@ -65,7 +65,14 @@ class ImageTable:
         slots, k = rel // self.tokens_per_image, rel % self.tokens_per_image
         with self._lock:
             frames = {s: self._frames[s] for s in slots.unique().tolist()}
-        out = torch.stack([frames[s][j] for s, j in zip(slots.tolist(), k.tolist())])
+        if len(frames) == 1:
+            (emb,) = frames.values()
+            return emb[k]
+        out = torch.empty(ids.shape[0], *next(iter(frames.values())).shape[1:],
+                          dtype=next(iter(frames.values())).dtype, device=ids.device)
+        for s, emb in frames.items():
+            sel = slots == s
+            out[sel] = emb[k[sel]]
         return out
 
 
