@@ -16,24 +16,31 @@ from agent.config import CameraConfig
 from .camera import camera_info
 from .gripper import EPSILON_M
 from .machine import ArmMachine
-from .scene import BOWL_RADIUS_M, BOWL_WALL_HEIGHT_M, CUBE_HALF_M
+from .objects import BOWL_RADIUS_M, BOWL_WALL_HEIGHT_M, CUBE_HALF_M, PLATE_HALF_HEIGHT_M, spec
 from .sim import TwinSim
 from .tasks import TASKS, get_task
 
 log = logging.getLogger("sim_twin.serve")
 
-TWIN_STATE_HZ = 20.0
+TWIN_STATE_HZ = 50.0  # fine enough to time a stop to the 20 ms
 INFO_PERIOD_S = 1.0
 
 
 def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
     """The privileged state: what the scripted expert and the supervisor may read."""
     r = sim.reading()
-    task = sim.task
-    info = {"instruction": task.instruction, "seed": sim.seed, "object": task.object,
-            "place": task.place, "cube_half_m": CUBE_HALF_M, "bowl_radius_m": BOWL_RADIUS_M,
-            "bowl_wall_height_m": BOWL_WALL_HEIGHT_M, "gripper_grasped": r.gripper.grasped,
-            "gripper_moving": r.gripper.moving, "grasp_epsilon_m": EPSILON_M}
+    task, episode = sim.task, sim.episode
+    first = episode.stages[0]
+    bodies = sorted({b for s in episode.stages for b in (s.object, s.place) if b})
+    info = {"instruction": task.instruction, "seed": sim.seed, "object": first.object,
+            "place": first.place, "cube_half_m": CUBE_HALF_M, "bowl_radius_m": BOWL_RADIUS_M,
+            "bowl_wall_height_m": BOWL_WALL_HEIGHT_M, "plate_half_height_m": PLATE_HALF_HEIGHT_M,
+            "gripper_grasped": r.gripper.grasped, "gripper_moving": r.gripper.moving,
+            "grasp_epsilon_m": EPSILON_M,
+            "stages": [[s.object, s.goal, s.place] for s in episode.stages],
+            "half_height_m": {b: spec(b).half_height_m for b in bodies},
+            "grasp_period_rad": {b: spec(b).grasp_period_rad for b in bodies},
+            "names": dict(episode.names)}
     info.update(extra or {})
     return TwinState(
         t_sim_s=r.time_s, t_mono_ns=time.monotonic_ns(), episode_id=sim.episode_id,

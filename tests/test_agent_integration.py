@@ -68,6 +68,7 @@ def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
         series = twin.speed_series(t_kill)  # the twin's own TCP, through the node's stop too
         still = next((t for t, v in series if v < 0.001), None)
         assert still is not None, f"never below 1 mm/s: {series[-5:]}"
+        print(f"killed policy: the twin's TCP under 1 mm/s after {still - t_kill:.3f} s")
         assert still - t_kill < 0.5, f"held after {still - t_kill:.3f} s"
         # ...and stays held while the worker is away (its restart takes longer than this).
         assert max(v for t, v in series if still < t < t_kill + 1.2) < 0.002

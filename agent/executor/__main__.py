@@ -11,6 +11,7 @@ import json
 import logging
 import queue
 import sys
+import threading
 import time
 
 import zenoh
@@ -53,6 +54,7 @@ class ExecutorProcess:
     def __init__(self, ctx: WorkerContext, arm: FrankaArm, executor: Executor):
         self.ctx, self.arm, self.ex = ctx, arm, executor
         self.requests: queue.Queue = queue.Queue()
+        self.wake = threading.Event()  # cuts a tick's wait short (a lost policy)
         keys, bus = ctx.keys, ctx.bus
         self.pub_command = bus.publisher(keys.command)
         self.pub_event = bus.publisher(keys.safety_event)
@@ -79,8 +81,9 @@ class ExecutorProcess:
 
     def _on_policy_liveliness(self, sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
-            log.warning("policy worker's liveliness lost: holding")
+            log.warning("policy worker's liveliness lost: braking")
             self.ex.policy_lost()
+            self.wake.set()  # act now, not at the next tick
 
     def _on_query(self, verb):
         def handler(query):
@@ -143,7 +146,8 @@ class ExecutorProcess:
                 self.ex.counters["overruns"] += 1
                 next_ns = time.monotonic_ns()
             else:
-                time.sleep(-late / 1e9)
+                self.wake.wait(-late / 1e9)
+                self.wake.clear()
 
     def shutdown(self) -> None:
         self.ex.disarm("executor shutting down")
