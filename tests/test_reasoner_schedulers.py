@@ -127,3 +127,22 @@ def test_static_batching_same_tokens_more_work(engine, ckpt):
         assert out[1].tokens_processed > ref[1].tokens_processed
     finally:
         static.close()
+
+
+def test_openvla_layout_runs_fast(tmp_path_factory):
+    """The OpenVLA-layout path (the checkpoint's own model code) through the same engine."""
+    ckpt = tiny_checkpoint("openvla", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    eng = make_engine("transformers", load_policy(ckpt))
+    try:
+        sched = make_scheduler("fast", eng, SHORT)
+        ds = run(sched, frames(2))
+        assert all(len(d.action_ids) == 7 for d in ds)
+    finally:
+        eng.close()
+
+
+def test_registries_name_the_choices(engine):
+    with pytest.raises(ValueError, match="fast-async"):
+        make_scheduler("fastest", engine)
+    with pytest.raises(ValueError, match="transformers"):
+        make_engine("tensorrt", engine.policy)
