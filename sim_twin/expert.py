@@ -1,7 +1,7 @@
 """The scripted expert: a phase machine over the twin's privileged state, pure numpy.
 
-    approach (above the object) → descend → grasp → lift → carry (above the place) → lower →
-    release → retreat → done
+    per stage: approach (above the object) → descend → grasp → lift → carry (above the place) →
+    lower → release → retreat; then the next stage, or done (a `lift` stage ends holding it)
 
 `Expert.act(state)` returns the 7-DoF delta action of `agent.bus.messages.Action`: (dx, dy, dz)
 m and a base-frame rotation vector, rad, toward the phase's waypoint and capped per step, and
@@ -32,6 +32,8 @@ class ExpertParams:
     grasp_depth_m: float = 0.0  # the TCP at the object's centre height, plus this
     lift_z_m: float = 0.16
     release_above_m: float = 0.035  # the object's bottom above the place's floor when released
+    plate_above_m: float = 0.012  # ... above the plate's top
+    stack_above_m: float = 0.008  # ... above the lower object's top
     at_m: float = 0.008  # a waypoint counts as reached within this
     at_rad: float = 0.06
     grasp_steps: int = 4  # policy steps to close the hand
@@ -44,9 +46,12 @@ def yaw_of(quaternion_xyzw) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def grasp_yaw(object_yaw: float) -> float:
-    """The cube's yaw folded into [-pi/4, pi/4]: its faces are every quarter turn."""
-    return (object_yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+def grasp_yaw(object_yaw: float, period_rad: float = math.pi / 2) -> float:
+    """The object's yaw folded into [-period/2, period/2] (a cube's faces come every quarter
+    turn, a bar's every half turn); a round object (period 0) is grasped at yaw 0."""
+    if period_rad <= 0:
+        return 0.0
+    return (object_yaw + period_rad / 2) % period_rad - period_rad / 2
 
 
 def down_with_yaw(yaw: float) -> np.ndarray:
@@ -67,27 +72,34 @@ def step_toward(position, quaternion, goal_position, goal_quaternion, p: ExpertP
 
 
 class Expert:
-    """One episode's phase machine; `reset()` between episodes."""
+    """One episode's phase machine over the task's stages; `reset()` between episodes.
+
+    `phase` and `stage` say where it is (the labels' SUBTASK comes from them); `attempts`
+    counts re-grasps after a missed grasp or a dropped object."""
 
     def __init__(self, params: ExpertParams = ExpertParams()):
         self.params = params
         self.reset()
 
     def reset(self) -> None:
-        self.phase, self._count, self._yaw, self.attempts = "approach", 0, None, 0
+        self.phase, self.stage, self._count, self._yaw, self.attempts = "approach", 0, 0, None, 0
+        self._opened_at = np.zeros(3)
 
     def act(self, state: TwinState) -> np.ndarray:
         p, info = self.params, state.info
+        stages = stages_of(info)
         ee = np.asarray(state.ee_pose, float)
-        obj = np.asarray(state.objects[info["object"]], float)
-        place = np.asarray(state.objects[info["place"]], float)
+        body, goal_kind, place_body = stages[min(self.stage, len(stages) - 1)]
+        obj = np.asarray(state.objects[body], float)
+        place = np.asarray(state.objects[place_body], float) if place_body else None
         if self._yaw is None or self.phase == "approach":
-            self._yaw = grasp_yaw(yaw_of(obj[3:]) - yaw_of(DOWN_XYZW))
-        goal, gripper = self._waypoint(ee, obj, place, state, info)
-        q_goal = down_with_yaw(self._yaw)
+            period = info.get("grasp_period_rad", {}).get(body, math.pi / 2)
+            self._yaw = grasp_yaw(yaw_of(obj[3:]) - yaw_of(DOWN_XYZW), period)
         if self.phase == "done":
-            return np.r_[np.zeros(6), 1.0]
-        return np.r_[step_toward(ee[:3], ee[3:], goal, q_goal, p), gripper]
+            return np.r_[np.zeros(6), 0.0 if goal_kind == "lift" else 1.0]
+        target = _Target(body, obj, goal_kind, place_body, place, info)
+        goal, gripper = self._waypoint(ee, target, state, len(stages))
+        return np.r_[step_toward(ee[:3], ee[3:], goal, down_with_yaw(self._yaw), p), gripper]
 
     def _reached(self, ee, goal) -> bool:
         near = np.linalg.norm(ee[:3] - goal) < self.params.at_m
@@ -97,12 +109,18 @@ class Expert:
     def _advance(self, to: str) -> None:
         self.phase, self._count = to, 0
 
-    def _waypoint(self, ee, obj, place, state, info):
-        p, half = self.params, info.get("cube_half_m", 0.02)
+    def _missed(self, state, t) -> bool:
+        """The hand closed on nothing, or the object fell out: go back for it."""
+        if state.gripper_width_m >= self.params.missed_width_m:
+            return False
+        self.attempts += 1
+        self._advance("approach")
+        return True
+
+    def _waypoint(self, ee, t: "_Target", state, n_stages: int):
+        p, obj, hh = self.params, t.obj, t.half_height_m
         above_obj = obj[:3] + [0.0, 0.0, p.hover_m]
         at_obj = np.r_[obj[:2], obj[2] + p.grasp_depth_m]
-        above_place = np.r_[place[:2], p.lift_z_m]
-        release = np.r_[place[:2], place[2] + 0.005 + half + p.release_above_m]
         phase = self.phase
         if phase == "approach":
             if self._reached(ee, above_obj):
@@ -118,18 +136,21 @@ class Expert:
                 self._advance("lift")
             return at_obj, 0.0
         if phase == "lift":
-            lifted = np.r_[ee[:2], p.lift_z_m]
-            if state.gripper_width_m < p.missed_width_m:
-                self.attempts += 1
-                self._advance("approach")
+            if self._missed(state, t):
                 return above_obj, 1.0
             if ee[2] > p.lift_z_m - 0.03:
+                if t.goal == "lift":
+                    self._advance("done")
+                    return np.r_[ee[:2], p.lift_z_m], 0.0
                 self._advance("carry")
-            return np.r_[obj[:2], p.lift_z_m] if ee[2] < obj[2] + 0.05 else lifted, 0.0
+            return (np.r_[obj[:2], p.lift_z_m] if ee[2] < obj[2] + 0.05
+                    else np.r_[ee[:2], p.lift_z_m]), 0.0
+        # The object may sit off-centre in the hand: aim the object, not the TCP.
+        offset = ee[:3] - obj[:3]
+        above_place = np.r_[t.place[:2] + offset[:2], p.lift_z_m]
+        release = np.r_[t.place[:2], t.release_z_m(p)] + offset
         if phase == "carry":
-            if state.gripper_width_m < p.missed_width_m:
-                self.attempts += 1
-                self._advance("approach")
+            if self._missed(state, t):
                 return above_obj, 1.0
             if self._reached(ee, above_place):
                 self._advance("lower")
@@ -137,16 +158,52 @@ class Expert:
         if phase == "lower":
             if self._reached(ee, release):
                 self._advance("release")
+                self._opened_at = offset  # the retreat leaves from where the hand opened
             return release, 0.0
+        hold = np.r_[t.place[:2], t.release_z_m(p)] + self._opened_at
         if phase == "release":
             self._count += 1
             if self._count > p.release_steps:
                 self._advance("retreat")
-            return release, 1.0
-        retreat = np.r_[place[:2], p.lift_z_m + 0.04]
-        if phase == "retreat" and self._reached(ee, retreat):
-            self._advance("done")
+            return hold, 1.0
+        retreat = np.r_[hold[:2], p.lift_z_m + 0.04]
+        if self._reached(ee, retreat):
+            self.stage += 1
+            self._advance("approach" if self.stage < n_stages else "done")
         return retreat, 1.0
+
+
+@dataclass(frozen=True)
+class _Target:
+    """This stage's object and place, as the waypoints need them."""
+    body: str
+    obj: np.ndarray
+    goal: str
+    place_body: str
+    place: np.ndarray | None
+    info: dict
+
+    @property
+    def half_height_m(self) -> float:
+        return self.info.get("half_height_m", {}).get(self.body, self.info.get("cube_half_m", 0.02))
+
+    def release_z_m(self, p: ExpertParams) -> float:
+        """The object's centre height when the hand opens above the place."""
+        hh, base = self.half_height_m, float(self.place[2])
+        if self.goal == "on":
+            return base + 2 * self.info.get("plate_half_height_m", 0.005) + hh + p.plate_above_m
+        if self.goal == "stack":
+            under = self.info.get("half_height_m", {}).get(self.place_body, 0.02)
+            return base + under + hh + p.stack_above_m
+        return base + 0.005 + hh + p.release_above_m
+
+
+def stages_of(info: dict) -> list[tuple[str, str, str]]:
+    """The task's stages (object, goal, place) from the twin state's info; legacy states carry
+    only `object` and `place`."""
+    if info.get("stages"):
+        return [tuple(s) for s in info["stages"]]
+    return [(info["object"], "in", info["place"])]
 
 
 def act(expert: Expert, state: TwinState) -> np.ndarray:

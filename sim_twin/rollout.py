@@ -1,6 +1,12 @@
 """Closed-loop rollouts in one process, no bus: the expert's actions applied as the executor
 applies them ("goal = measured TCP + delta", streamed through franka_node's own pacing at 50 Hz
-under the node's guard). For tests and, later, demonstrations."""
+under the node's guard), as fast as the CPU goes. For the expert's evaluation and the
+demonstration recorder.
+
+Noise injection (DART-style "perturb and recover"): with `NoiseParams`, short bursts of a random
+translation are added to the *executed* action in the free-space phases; the expert, closed-loop,
+recovers. The *label* stays the expert's clean action, so demonstrations cover off-nominal states
+with corrective labels."""
 
 from __future__ import annotations
 
@@ -30,6 +36,35 @@ class StreamParams:
     grasp_force_n: float = 20.0
 
 
+@dataclass(frozen=True)
+class NoiseParams:
+    start_probability: float = 0.06  # per policy step, outside a burst
+    burst_steps: tuple[int, int] = (2, 4)  # inclusive
+    magnitude_m: float = 0.015  # per policy step, added to the executed translation
+    phases: tuple[str, ...] = ("approach", "carry", "retreat")
+    seed_offset: int = 7919  # the burst generator's seed is the episode's seed + this
+
+
+class Perturber:
+    """The noise bursts of one episode, seeded."""
+
+    def __init__(self, params: NoiseParams, seed: int):
+        self.params, self.rng = params, np.random.default_rng(seed + params.seed_offset)
+        self.left, self.offset = 0, np.zeros(3)
+
+    def __call__(self, phase: str, action: np.ndarray) -> np.ndarray:
+        p = self.params
+        if self.left == 0 and phase in p.phases and self.rng.random() < p.start_probability:
+            self.left = int(self.rng.integers(p.burst_steps[0], p.burst_steps[1] + 1))
+            d = self.rng.normal(size=3)
+            self.offset = d / max(np.linalg.norm(d), 1e-9) * p.magnitude_m
+        if self.left == 0 or phase not in p.phases:
+            self.left = 0
+            return action
+        self.left -= 1
+        return np.r_[action[:3] + self.offset, action[3:]]
+
+
 @dataclass
 class Rollout:
     success: bool
@@ -37,12 +72,19 @@ class Rollout:
     sim_time_s: float
     refused: int
     attempts: int
+    perturbed_steps: int = 0
 
 
 def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
-                params: StreamParams = StreamParams()) -> Rollout:
-    """Runs one episode from the sim's current layout until success or `max_sim_s`."""
+                params: StreamParams = StreamParams(), noise: NoiseParams | None = None,
+                observer=None) -> Rollout:
+    """Runs one episode from the sim's current layout until success or `max_sim_s`.
+
+    `observer(step, state, label, executed)` is called at every policy step, before the action
+    is applied (the recorder renders the frame there); not at the final, successful state."""
     expert.reset()
+    perturb = Perturber(noise, sim.seed) if noise is not None else None
+    perturbed = 0
     start = sim.start_cartesian()
     guard = Guard(GuardOptions(), KIND_CARTESIAN, start)
     guard.set_holder(1, 0)
@@ -56,8 +98,12 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
             state = twin_state(sim)
             if state.success:
                 return Rollout(True, tick // ticks_per_action, sim.data.time - t0, refused,
-                               expert.attempts)
-            action = expert.act(state)
+                               expert.attempts, perturbed)
+            label = expert.act(state)
+            action = perturb(expert.phase, label) if perturb is not None else label
+            perturbed += int(action is not label)
+            if observer is not None:
+                observer(tick // ticks_per_action, state, label, action)
             goal = np.r_[measured[:3] + action[:3], compose_rotvec(measured[3:], action[3:6])]
             gripper_open = _gripper(sim, action[6] > 0.5, gripper_open, params)
         current = cartesian_step(current, goal, measured, params.max_velocity_mps,
@@ -71,7 +117,7 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
             refused += 1
         sim.step(steps_per_tick)
     return Rollout(False, int(max_sim_s * params.policy_hz), sim.data.time - t0, refused,
-                   expert.attempts)
+                   expert.attempts, perturbed)
 
 
 def _gripper(sim: TwinSim, want_open: bool, is_open, params: StreamParams):

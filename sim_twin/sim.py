@@ -16,12 +16,16 @@ import numpy as np
 
 from . import control
 from .gripper import MAX_WIDTH_M, GripperModel, GripperReading
-from .scene import ARM_JOINTS, CUBES, FINGER_JOINTS, JOINT_OFFSETS_RAD, TORQUE_LIMITS_NM
-from .tasks import Task
+from .objects import COLOURS, POOL
+from .scene import (ARM_JOINTS, CAMERA_NAME, FINGER_JOINTS, HEADLIGHT_AMBIENT, HEADLIGHT_DIFFUSE,
+                    JOINT_OFFSETS_RAD, LIGHT_NAME, SUN_DIFFUSE, TORQUE_LIMITS_NM, camera_quat)
+from .layout import Episode, Task
 
 # franka-node's ready pose, wire convention.
 READY_Q_RAD = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
-OBJECTS = (*CUBES, "bowl")
+OBJECTS = tuple(POOL)
+# An object counts as held when the TCP is this close to its centre and the hand is not open.
+HELD_DISTANCE_M = 0.04
 
 
 @dataclass(frozen=True)
@@ -57,21 +61,25 @@ class TwinSim:
         self._finger_act = np.array([model.actuator(f"finger{i}").id for i in (1, 2)])
         self._objects = {n: (model.joint(n).qposadr[0], model.joint(n).dofadr[0]) for n in OBJECTS}
         self.gripper = GripperModel()
+        self._visuals = _Visuals(model)
         self.task, self.seed, self.episode_id = task, seed, ""
         self.reset(task, seed)
 
     # -- episodes --------------------------------------------------------------------------
 
     def reset(self, task: Task, seed: int, episode_id: str = "") -> None:
-        """Lays out `task` for `seed`, puts the arm at the ready pose with the hand open, and
-        re-seeds a running session at the new pose (as if the arm had been moved there)."""
+        """Lays out `task` for `seed` (poses, recolours, light and camera jitter), puts the arm at
+        the ready pose with the hand open, and re-seeds a running session at the new pose (as if
+        the arm had been moved there)."""
+        episode = task.episode(seed)
         with self.lock:
-            self.task, self.seed, self.episode_id = task, seed, episode_id
+            self.task, self.seed, self.episode_id, self.episode = task, seed, episode_id, episode
             d = self.data
             d.qvel[:], d.qacc_warmstart[:] = 0.0, 0.0
             d.qpos[self._qadr] = READY_Q_RAD - JOINT_OFFSETS_RAD
             d.qpos[self._fingers_q] = MAX_WIDTH_M / 2
-            for name, pose in task.layout(seed).items():
+            self._visuals.apply(episode)
+            for name, pose in episode.poses.items():
                 adr = self._objects[name][0]
                 d.qpos[adr:adr + 3] = pose[:3]
                 d.qpos[adr + 3:adr + 7] = np.r_[pose[6], pose[3:6]]  # MuJoCo is wxyz
@@ -214,12 +222,44 @@ class TwinSim:
             dof = self._objects[name][1]
             return float(np.linalg.norm(self.data.qvel[dof:dof + 3]))
 
+    def held(self, name: str) -> bool:
+        """`name` is between the fingers of a hand that is not open."""
+        with self.lock:
+            adr = self._objects[name][0]
+            near = np.linalg.norm(self.data.qpos[adr:adr + 3] - self.data.site_xpos[self._site])
+            width = float(np.sum(self.data.qpos[self._fingers_q]))
+            return bool(near < HELD_DISTANCE_M and 0.005 < width < MAX_WIDTH_M - 0.004)
+
     def success(self) -> bool:
         with self.lock:
-            return self.task.success(self.object_poses(), self.object_speed(self.task.object))
+            return self.episode.success(self.object_poses(), self.object_speed, self.held)
 
     def copy_into(self, other: mujoco.MjData) -> float:
         """Copies the state for rendering into `other` (then `mj_forward` it unlocked)."""
         with self.lock:
             other.qpos[:], other.qvel[:], other.time = self.data.qpos, self.data.qvel, self.data.time
             return float(self.data.time)
+
+
+class _Visuals:
+    """An episode's camera, light, colours and parked bodies, set on the model from the scene's
+    nominal values (never from the model's current ones: several sims may share one model).
+    Parked bodies (not on the table) float still with their contacts off: no physics cost."""
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        self.camera, self.light = model.camera(CAMERA_NAME).id, model.light(LIGHT_NAME).id
+        self.geoms = {n: np.flatnonzero(model.geom_bodyid == model.body(n).id) for n in OBJECTS}
+
+    def apply(self, episode: Episode) -> None:
+        m, k = self.model, episode.light_scale
+        m.cam_pos[self.camera] = episode.camera_pos_m
+        m.cam_quat[self.camera] = camera_quat(episode.camera_pos_m, episode.camera_look_at_m)
+        m.light_diffuse[self.light] = min(1.0, SUN_DIFFUSE * k)
+        m.vis.headlight.ambient = min(1.0, HEADLIGHT_AMBIENT * k)
+        m.vis.headlight.diffuse = min(1.0, HEADLIGHT_DIFFUSE * k)
+        for body, geoms in self.geoms.items():
+            m.geom_rgba[geoms] = episode.rgba.get(body, COLOURS[POOL[body].colour])
+            parked = body not in episode.on_table
+            m.body_gravcomp[m.body(body).id] = 1.0 if parked else 0.0
+            m.geom_contype[geoms] = m.geom_conaffinity[geoms] = 0 if parked else 1

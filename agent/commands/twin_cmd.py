@@ -1,18 +1,56 @@
-"""`ecot-agent twin ...`: the MuJoCo twin on its own (serve), and its tasks."""
+"""`ecot-agent twin ...`: the MuJoCo twin on its own (serve), its tasks and suites, the scripted
+expert's evaluation, the demonstration recorder and the reasoning statistics."""
 
 from __future__ import annotations
+
+import json
+import os
 
 from .common import CommandError
 
 
 def add_commands(sub) -> None:
-    p = sub.add_parser("twin", help="the MuJoCo twin: serve it alone, list its tasks")
+    p = sub.add_parser("twin", help="the MuJoCo twin: serve it, list tasks, evaluate the expert, "
+                                    "record demonstrations, reasoning statistics")
     tsub = p.add_subparsers(dest="twin_command", metavar="ACTION", required=True)
     serve = tsub.add_parser("serve", help="serve the twin as franka-node does, and its camera")
     serve.add_argument("--config", required=True)
     serve.set_defaults(func=_serve)
-    tasks = tsub.add_parser("tasks", help="list the twin's tasks")
+    tasks = tsub.add_parser("tasks", help="list the twin's suites and tasks")
+    tasks.add_argument("--json", action="store_true")
     tasks.set_defaults(func=_tasks)
+    workers = min(2, os.cpu_count() or 1)
+    ev = tsub.add_parser("eval-expert", help="the scripted expert's success rate per suite "
+                                             "(in process, faster than real time)")
+    ev.add_argument("--suite", default="all", help="a suite name, or `all` (the training suites)")
+    ev.add_argument("--episodes", type=int, default=50, help="per suite")
+    ev.add_argument("--workers", type=int, default=workers)
+    ev.add_argument("--seed", type=int, default=0, help="seed of each suite's first episode")
+    ev.add_argument("--noise", action="store_true", help="with noise injection")
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=_eval_expert)
+    rec = tsub.add_parser("record", help="record ECoT-annotated demonstrations (LeRobot v2.1 "
+                                         "layout + OpenVLA dataset_statistics.json)")
+    rec.add_argument("--suite", default="all")
+    rec.add_argument("--episodes", type=int, default=125, help="per suite")
+    rec.add_argument("--out", required=True, help="the dataset directory (resumed if it exists)")
+    rec.add_argument("--workers", type=int, default=workers)
+    rec.add_argument("--noise", type=float, default=0.3,
+                     help="fraction of episodes with noise injection (perturb and recover)")
+    rec.add_argument("--seed", type=int, default=1000)
+    rec.add_argument("--width", type=int, default=640, help="camera width, px")
+    rec.add_argument("--height", type=int, default=480, help="camera height, px")
+    rec.add_argument("--name", default="twin_demos", help="the dataset's key in the statistics")
+    rec.add_argument("--no-progress", action="store_true")
+    rec.set_defaults(func=_record)
+    st = tsub.add_parser("stats", help="per-tag update ratio and token length of a dataset's "
+                                       "reasoning (the Fast ECoT paper's figure)")
+    st.add_argument("dir")
+    st.add_argument("--json", action="store_true")
+    st.add_argument("--plot", metavar="OUT.png")
+    st.add_argument("--tokenizer", default="auto",
+                    help="auto | twin | whitespace | a checkpoint directory")
+    st.set_defaults(func=_stats)
 
 
 def _twin_module(name: str):
@@ -20,7 +58,7 @@ def _twin_module(name: str):
     try:
         return importlib.import_module(f"sim_twin.{name}")
     except ModuleNotFoundError as e:
-        if e.name in ("mujoco", "gymnasium_robotics"):
+        if e.name in ("mujoco", "gymnasium_robotics", "pyarrow"):
             raise CommandError(f"the twin needs {e.name}: pip install 'fast-ecot-agent[sim]'") from None
         raise
 
@@ -30,7 +68,75 @@ def _serve(args) -> int:
 
 
 def _tasks(args) -> int:
-    tasks = _twin_module("tasks")
-    for name, task in tasks.TASKS.items():
-        print(f"{name}: {getattr(task, 'description', '')}")
+    suites, tasks = _twin_module("suites"), _twin_module("tasks")
+    listing = {"legacy": {n: t.instruction for n, t in tasks.LEGACY_TASKS.items()}}
+    for name, suite in suites.SUITES.items():
+        listing[name] = {t.name: t.instruction for t in suite.tasks}
+    if args.json:
+        print(json.dumps(listing, indent=2))
+        return 0
+    for group, entries in listing.items():
+        print(f"{group}:")
+        for name, instruction in entries.items():
+            print(f"  {name}: {instruction}")
+    return 0
+
+
+def _known_suite(name: str) -> None:
+    suites = _twin_module("suites")
+    if name != "all" and name not in suites.SUITES:
+        raise CommandError(f"unknown suite {name!r}; known: all, {', '.join(suites.SUITES)}")
+
+
+def _eval_expert(args) -> int:
+    _known_suite(args.suite)
+    _twin_module("serve").choose_gl()
+    report = _twin_module("evaluate").evaluate(args.suite, args.episodes, args.workers,
+                                               args.seed, args.noise)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for name, s in report["suites"].items():
+            print(f"{name:14s} {s['success_rate']:.3f} over {s['episodes']} episodes"
+                  + (f"  failed: {', '.join(s['failures'])}" if s["failures"] else ""))
+        print(f"{report['wall_s']} s wall, {report['realtime_factor']}x real time")
+    return 0
+
+
+def _record(args) -> int:
+    _known_suite(args.suite)
+    _twin_module("serve").choose_gl()
+    report = _twin_module("record").record(
+        args.suite, args.episodes, args.out, args.workers, args.width, args.height,
+        noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress)
+    print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
+          f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
+          f"{report['frames_per_s']} steps/s; 500 demos would take "
+          f"{report['projected_500_demos_min']} min; {report['episodes_total']} in {args.out}, "
+          f"{report['bytes'] / 1e6:.1f} MB")
+    if report["skipped"]:
+        print(f"skipped (the expert failed every retry): {', '.join(report['skipped'])}")
+    return 0
+
+
+def _stats(args) -> int:
+    from pathlib import Path
+    if not Path(args.dir, "meta", "info.json").is_file():
+        raise CommandError(f"{args.dir}: not a twin dataset (no meta/info.json); "
+                           "record one with `ecot-agent twin record`")
+    dataset, rs = _twin_module("dataset"), _twin_module("reasoning_stats")
+    tokenize, tokenizer = rs.tokenizer_seam(args.tokenizer)
+    stats = rs.reasoning_stats(dataset.load_reasoning(args.dir), tokenize)
+    stats["tokenizer"] = tokenizer
+    if args.plot:
+        rs.plot(stats, args.plot, f"{Path(args.dir).name}: {stats['episodes']} episodes, "
+                                  f"{stats['steps']} steps")
+    if args.json:
+        print(json.dumps(stats))
+        return 0
+    print(f"{stats['episodes']} episodes, {stats['steps']} steps; tokens: {tokenizer}")
+    print(f"{'tag':20s} {'update ratio':>18s} {'tokens':>16s}")
+    for tag, s in stats["tags"].items():
+        print(f"{tag:20s} {s['update_ratio_mean']:8.3f} ± {s['update_ratio_std']:<7.3f} "
+              f"{s['tokens_mean']:7.1f} ± {s['tokens_std']:<6.1f}")
     return 0

@@ -1,0 +1,231 @@
+"""The demonstration recorder: the scripted expert in closed loop, in process and faster than real
+time, over worker processes; each policy step renders the camera (one pass at the camera size,
+JPEG-encoded as the twin's camera does, then decoded and resized to 224x224 exactly as the
+reasoner's `frames.to_rgb224` does), and each successful episode is labelled with ECoT
+reasoning (`annotate`) and written by the parent, in order (`dataset.DatasetWriter`).
+
+    python -m sim_twin.record --suite all --episodes 125 --out /work/data/twin-demos
+
+Episode i of a suite runs task i mod n_tasks with seed `seed0 + i` (recording seeds start at
+1000, apart from the evaluation's 0..); a seed whose episode fails is replaced by
+seed + 100000 k. A fraction of the episodes (`--noise`) runs with noise injection.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
+from .suites import resolve_suites
+
+PHYSICS_HZ = 1000
+POLICY_HZ = 5.0  # Bridge's control rate
+RECORD_SEED0 = 1000
+RETRIES = 4
+JPEG_224_QUALITY = 95
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    index: int  # the episode's index in the dataset
+    suite: str
+    task: str
+    seed: int
+    noise: bool
+
+
+def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
+              noise_fraction: float = 0.3) -> list[RecordJob]:
+    """`episodes` per suite, interleaved across suites (so a partial run covers all of them)."""
+    suites = resolve_suites(suite_name)
+    jobs = []
+    for i in range(episodes):
+        for s in suites:
+            noise = bool(np.random.default_rng(seed0 + i).random() < noise_fraction)
+            jobs.append(RecordJob(len(jobs), s.name, s.tasks[i % len(s.tasks)].name, seed0 + i,
+                                  noise))
+    return jobs
+
+
+class _Worker:
+    """Per-process state: the model, a renderer, the camera settings."""
+
+    def __init__(self, width: int, height: int, jpeg_quality: int):
+        from .camera import Offscreen
+        from .scene import CAMERA_NAME, build_model
+        self.width, self.height, self.quality = width, height, jpeg_quality
+        self.model = build_model(PHYSICS_HZ, width, height)
+        self.offscreen = Offscreen(self.model, width, height, CAMERA_NAME)
+
+
+_W: _Worker | None = None
+
+
+def _init(width: int, height: int, jpeg_quality: int) -> None:
+    global _W
+    from .serve import choose_gl
+    choose_gl()
+    _W = _Worker(width, height, jpeg_quality)
+
+
+def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _image_stats(frames: np.ndarray) -> dict:
+    x = frames[:, ::4, ::4].reshape(-1, 3) / 255.0
+    per = lambda v: [[[float(c)]] for c in v]  # LeRobot's (c, 1, 1)
+    return {"mean": per(x.mean(0)), "std": per(x.std(0)), "min": per(x.min(0)),
+            "max": per(x.max(0)), "count": [int(len(frames))]}
+
+
+def record_job(job: RecordJob) -> tuple[RecordJob, EpisodeData | None, dict]:
+    """One demonstration (retrying failed seeds), or None; and its timing."""
+    for k in range(RETRIES + 1):
+        started = time.perf_counter()
+        ep = _record(job, job.seed + 100000 * k)
+        if ep is not None:
+            return job, ep, {"wall_s": time.perf_counter() - started, "retries": k}
+    return job, None, {"wall_s": 0.0, "retries": RETRIES + 1}
+
+
+def _record(job: RecordJob, seed: int) -> EpisodeData | None:
+    from agent.reasoner.frames import to_rgb224
+    from .annotate import Camera, Labeler, StepRecord
+    from .expert import Expert
+    from .rollout import NoiseParams, StreamParams, run_episode
+    from .scene import CAMERA_FOVY_DEG
+    from .sim import TwinSim
+    from .tasks import get_task
+    w = _W
+    task = get_task(job.task)
+    sim = TwinSim(w.model, task, seed)
+    expert = Expert()
+    jpegs, jpegs224, frames224, states, labels, executed, records, phases = ([] for _ in range(8))
+
+    def observe(step, state, label, action):
+        rgb, _ = w.offscreen.render(sim.data, depth=False)
+        blob = _jpeg(rgb, w.quality)
+        small = to_rgb224("jpeg", blob, w.width, w.height)
+        jpegs.append(blob)
+        frames224.append(small)
+        jpegs224.append(_jpeg(small, JPEG_224_QUALITY))
+        states.append(_proprio(state))
+        labels.append(np.asarray(label, np.float32))
+        executed.append(np.asarray(action, np.float32))
+        phases.append(expert.phase)
+        records.append(StepRecord(np.asarray(state.ee_pose[:3]), dict(state.objects),
+                                  np.asarray(label, float), expert.phase, expert.stage))
+
+    result = run_episode(sim, expert, max_sim_s=40.0 * len(task.stages),
+                         params=StreamParams(policy_hz=POLICY_HZ),
+                         noise=NoiseParams() if job.noise else None, observer=observe)
+    if not result.success or not records:
+        return None
+    ep = sim.episode
+    camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
+    reasoning = Labeler(ep, camera, task.extra.get("target", "")).label(records)
+    f224 = np.stack(frames224)
+    return EpisodeData(
+        task=job.task, instruction=task.instruction, seed=seed, images_jpeg=jpegs,
+        images_224_jpeg=jpegs224, state=np.stack(states), action=np.stack(labels),
+        action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
+        image_stats={IMAGE_224_KEY: _image_stats(f224)},
+        extra={"suite": job.suite, "noise": job.noise, "attempts": result.attempts,
+               "perturbed_steps": result.perturbed_steps})
+
+
+def _proprio(state) -> np.ndarray:
+    """[x, y, z, roll, pitch, yaw, gripper]: the TCP (extrinsic xyz Euler) and the hand's
+    opening in [0, 1] (1 = open)."""
+    x, y, z, w = state.ee_pose[3:]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([*state.ee_pose[:3], roll, pitch, yaw,
+                     min(1.0, state.gripper_width_m / 0.08)], np.float32)
+
+
+def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,
+           height: int = 480, jpeg_quality: int = 90, noise_fraction: float = 0.3,
+           seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True) -> dict:
+    """Records (or resumes recording) the dataset at `out`; returns the throughput report."""
+    from .tasks import get_task
+    jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction)
+    instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
+    writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
+    todo = jobs[writer.next_index:]
+    bar = _progress(len(jobs), writer.next_index, progress)
+    started, frames, skipped = time.perf_counter(), 0, []
+    args = (width, height, jpeg_quality)
+    if workers > 1 and len(todo) > 1:
+        ctx = mp.get_context("spawn")
+        pool = ctx.Pool(workers, initializer=_init, initargs=args)
+        results = pool.imap(record_job, todo)  # ordered: episodes land in index order
+    else:
+        pool = None
+        _init(*args)
+        results = map(record_job, todo)
+    try:
+        for job, ep, timing in results:
+            if ep is None:
+                skipped.append(f"{job.task}@{job.seed}")
+                bar.update(1)
+                continue
+            writer.write(ep)
+            frames += len(ep.action)
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    wall = time.perf_counter() - started
+    done = len(todo) - len(skipped)
+    per_demo = wall / max(1, done)
+    return {"out": str(out), "episodes_written": done, "episodes_total": writer.next_index,
+            "frames_written": frames, "skipped": skipped, "wall_s": round(wall, 1),
+            "episodes_per_min": round(60 * done / max(wall, 1e-9), 2),
+            "frames_per_s": round(frames / max(wall, 1e-9), 1),
+            "projected_500_demos_min": round(500 * per_demo / 60, 1),
+            "bytes": sum(p.stat().st_size for p in writer.root.rglob("*") if p.is_file())}
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, unit="demo", disable=not enabled, file=sys.stderr,
+                desc="recording")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_twin.record")
+    parser.add_argument("--suite", default="all")
+    parser.add_argument("--episodes", type=int, default=125, help="per suite")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument("--noise", type=float, default=0.3, help="fraction with noise injection")
+    parser.add_argument("--seed", type=int, default=RECORD_SEED0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    from .serve import choose_gl
+    choose_gl()
+    report = record(args.suite, args.episodes, args.out, args.workers,
+                    noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress)
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
