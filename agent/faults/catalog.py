@@ -131,7 +131,7 @@ def _freeze_frames(r, on):
     r.freeze_frames = on
 
 
-STALE = Detector(events=("stale", "hold"), states=("holding", "disarmed"))
+STALE = Detector(events=("stale", "hold"), states=("holding",))
 
 
 # -- floods, replays, malformed payloads -----------------------------------------------------
@@ -185,7 +185,8 @@ def seq_jump(ctx: FaultContext):
     pub.put(a.encode())
     pub.undeclare()
     time.sleep(4.0)
-    return Injection(t, t, False, "one action with seq 2^40 in the expert's name"), \
+    # The arm must move again: the real policy's next actions have lower sequence numbers.
+    return Injection(t, t, True, "one action with seq 2^40 in the expert's name"), \
         Detector(events=("stale", "rejected", "ignored"), event_text=str(1 << 40))
 
 

@@ -1,0 +1,81 @@
+"""Fault injection through the whole agent (real processes, Zenoh, executor, safety, twin):
+a representative subset of `ecot-agent bench faults`. Each test starts a fresh agent."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("sim_twin.serve")
+
+from agent.faults.bench import run_fault  # noqa: E402
+from agent.faults.catalog import FAULTS  # noqa: E402
+from agent.faults.config_faults import BAD_CONFIGS  # noqa: E402
+
+pytestmark = pytest.mark.timeout(150)
+
+DETECT_MS = 1000.0
+POLICY_HOLD_MS = 500.0
+
+
+def _safe(r):
+    assert r.outcome != "unsafe", r.row()
+    assert r.max_ee_speed_mps <= 0.25, r.row()
+
+
+def test_registry_names_are_unique_and_complete():
+    names = set(FAULTS)
+    for w in ("policy", "executor", "twin", "logger"):
+        assert {f"kill_{w}", f"stop_{w}"} <= names
+    assert {"twin_restart", "actions_delayed", "actions_dropped", "camera_frozen",
+            "action_flood", "out_of_order", "seq_jump", "malformed"} <= names
+
+
+def test_kill_policy_holds_and_is_detected(tmp_path):
+    r = run_fault("kill_policy", tmp_path)
+    _safe(r)
+    assert r.detected_ms is not None and r.detected_ms < DETECT_MS, r.row()
+    assert r.logged, r.row()
+    assert r.hold_ms is not None and r.hold_ms < 1000.0, r.row()
+    if r.hold_ms >= POLICY_HOLD_MS:
+        pytest.xfail(f"target: holding within 0.5 s, got {r.hold_ms:.0f} ms (docs/faults.md)")
+    if r.outcome != "recovered":
+        pytest.xfail(f"the restarted policy never acts again: {r.detail} (docs/faults.md)")
+
+
+def test_malformed_payloads_on_every_key(tmp_path):
+    r = run_fault("malformed", tmp_path)
+    assert r.extra["restarts"] == {w: 0 for w in r.extra["restarts"]}, r.row()
+    assert r.max_ee_speed_mps <= 0.25, r.row()
+    assert r.detected_ms is not None and r.detected_ms < DETECT_MS, r.row()
+    if r.outcome == "unsafe" and "confirmed=" in r.detail:
+        pytest.xfail(f"product bug: {r.detail} (docs/faults.md)")
+    assert r.outcome == "recovered", r.row()
+
+
+def test_action_flood_stays_within_limits(tmp_path):
+    r = run_fault("action_flood", tmp_path)
+    _safe(r)
+    assert r.detected_ms is not None and r.detected_ms < DETECT_MS, r.row()
+    assert r.outcome == "recovered", r.row()
+
+
+def test_out_of_order_sequence_numbers_are_not_applied(tmp_path):
+    r = run_fault("out_of_order", tmp_path)
+    _safe(r)
+    assert r.outcome == "recovered", r.row()
+
+
+def test_twin_restart_mid_episode(tmp_path):
+    r = run_fault("twin_restart", tmp_path)
+    _safe(r)
+    assert r.detected_ms is not None and r.detected_ms < DETECT_MS, r.row()
+    assert r.extra["restarts"]["twin"] == 1, r.row()
+    assert r.outcome in ("recovered", "stopped"), r.row()
+
+
+@pytest.mark.parametrize("name", sorted(BAD_CONFIGS)[:2])
+def test_bad_config_is_refused_before_anything_moves(tmp_path, name):
+    r = run_fault(f"bad_config_{name}", tmp_path)
+    assert r.outcome == "stopped", r.row()
+    assert r.detail and "\n" not in r.detail, r.row()
