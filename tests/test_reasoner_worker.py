@@ -32,6 +32,12 @@ def jpeg(t: int) -> bytes:
     return buf.getvalue()
 
 
+def wait_for(cond, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not cond():
+        time.sleep(0.1)
+
+
 def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
     ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
     path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
@@ -67,10 +73,10 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
                     cam.start()
                 time.sleep(0.5)
             assert actions, "no action within 60 s"
-            time.sleep(3.0)
+            wait_for(lambda: len(actions) >= 5, 30)
             n_before = len(traces)
             bus.publish(keys.instruction, Instruction(2, "ep2", "Open the drawer", time.time_ns(), True))
-            time.sleep(2.5)
+            wait_for(lambda: any(t.episode_id == "ep2" for t in traces[n_before:]), 30)
         finally:
             stop.set()
             proc.send_signal(signal.SIGTERM)

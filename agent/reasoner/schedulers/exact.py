@@ -2,8 +2,8 @@
 speculative decoding), so the trace is token for token what `ecot` produces under greedy decoding.
 
 Per tag, the draft is the previous step's content for that tag; after a rejection the draft
-re-aligns by prompt lookup (the longest recent n-gram of the new text found in the old one) or,
-failing that, by position. Each verification is one forward over pending + draft; accepted
+re-aligns by prompt lookup: the longest recent n-gram of the new text found in the old content,
+else in this trace so far (repeated names, numbers, phrases), else the old content by position. Each verification is one forward over pending + draft; accepted
 tokens cost no extra forward, so a stable trace costs a handful of forwards instead of one per
 token. The ends of steps follow `ecot` exactly: a budgeted step ends after its length, a natural
 one at the first stop id; then the scheduled tag is written.
@@ -19,13 +19,23 @@ DRAFT_TOKENS = 48   # longest draft per verification
 LOOKUP_NGRAM = 3    # n-gram length used to re-align a draft after a rejection
 
 
-def propose(out: list[int], prev: list[int], max_len: int) -> list[int]:
-    """The continuation of `out` found in `prev`: by n-gram lookup, else by position."""
-    for n in range(min(LOOKUP_NGRAM, len(out)), 0, -1):
-        tail = out[-n:]
-        for j in range(len(prev) - n, -1, -1):
-            if prev[j:j + n] == tail:
-                return prev[j + n:j + n + max_len]
+def _lookup(tail: list[int], source: list[int], max_len: int) -> list[int]:
+    """What follows the last occurrence of `tail` in `source` ([] if none)."""
+    n = len(tail)
+    for j in range(len(source) - n - 1, -1, -1):
+        if source[j:j + n] == tail:
+            return source[j + n:j + n + max_len]
+    return []
+
+
+def propose(out: list[int], prev: list[int], max_len: int, history: list[int] = ()) -> list[int]:
+    """A draft to follow `out`: n-gram lookup in `prev` (this tag last step), then in `history`
+    (this trace so far, `out` included), then `prev` by position."""
+    for n in range(min(LOOKUP_NGRAM, len(out)), 1, -1):
+        for source in (prev, list(history)):
+            draft = _lookup(out[-n:], source, max_len)
+            if draft:
+                return draft
     return prev[len(out):len(out) + max_len]
 
 
@@ -44,7 +54,7 @@ class FastExact(Scheduler):
         req = ctx.request([], tag)
         return req.max_new_tokens, req.stop_ids
 
-    def _gen_step(self, session, ctx: Ctx, tag: str) -> tuple[list[int], int, int]:
+    def _gen_step(self, session, ctx: Ctx, tag: str, history: list[int]) -> tuple[list[int], int, int]:
         """One tag's content, the cache left right after it; (content, forwards, accepted)."""
         limit, stops = self._limit(ctx, tag)
         prev, out, forwards, accepted = self._prev.get(tag, []), [], 0, 0
@@ -52,7 +62,8 @@ class FastExact(Scheduler):
         while True:
             room = min(limit - len(out) - 1, k)
             # The pending greedy token comes first; the draft is what follows it in `prev`.
-            draft = propose(out + [session.pending], prev, room) if room > 0 else []
+            head = out + [session.pending]
+            draft = propose(head, prev, room, history + head) if room > 0 else []
             emitted = session.advance(draft)
             k = self.draft_tokens if len(emitted) - 1 == len(draft) else len(emitted)
             forwards, accepted = forwards + 1, accepted + len(emitted) - 1
@@ -72,7 +83,8 @@ class FastExact(Scheduler):
         tags = list(self.order) + [ecot.ACTION]
         for k, tag in enumerate(tags):
             n0, t0 = self.engine.tokens_processed(), _now()
-            out, forwards, accepted = self._gen_step(session, ctx, tag)
+            history = [i for _, c in steps for i in c]
+            out, forwards, accepted = self._gen_step(session, ctx, tag, history)
             if k + 1 < len(tags):
                 session.force(ctx.tag_ids(tags[k + 1]))
                 steps.append((tag, out))
