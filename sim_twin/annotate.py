@@ -140,6 +140,7 @@ class Labeler:
         names = episode.names
         first = episode.stages[0].object
         self.noun = {b: names.get(b, spec(b).name()) for b in names}
+        self.box_name = dict(self.noun)  # what a detector would call each body
         if target_phrase:
             self.noun[first] = target_phrase
         self.plans = [self._plan_steps(s) for s in episode.stages]
@@ -190,7 +191,7 @@ class Labeler:
         for body in self.episode.on_table:
             box = box_of(body, np.asarray(objects[body], float), self.camera)
             if box is not None:
-                parts.append(f"a {self.noun[body]} [{', '.join(str(v) for v in box)}]")
+                parts.append(f"a {self.box_name[body]} [{', '.join(str(v) for v in box)}]")
         return ", ".join(parts)
 
     def _subtask_reason(self, stage, k: int, stage_index: int) -> str:
@@ -220,12 +221,19 @@ class Labeler:
         elif r.phase == "release":
             return f"The {o} is {('in' if stage.goal == 'in' else 'on')} the {p}, so the gripper should open to release it."
         elif r.phase == "lift":
-            return f"The {o} is grasped and must come clear of the table, so the arm should {move}."
+            return f"The {o} is grasped and must come clear of the table, so {_should(move)}."
         elif r.phase == "retreat":
-            return f"The {o} has been released, so the arm should back away from it: {move}."
+            return f"The {o} has been released and the arm backs away from it, so {_should(move)}."
         else:
-            return f"The task is complete, so the arm should {move}."
-        return f"{_sentence(what + ' is ' + _relation(delta) + ' the gripper')[:-1]}, so the arm should {move}."
+            return f"The task is complete, so {_should(move)}."
+        return f"{_sentence(what + ' is ' + _relation(delta) + ' the gripper')[:-1]}, so {_should(move)}."
+
+
+def _should(move: str) -> str:
+    """"the arm should move up", "the gripper should close", "the arm should stop"."""
+    if move in ("close gripper", "open gripper"):
+        return f"the gripper should {move.split()[0]}"
+    return f"the arm should {move}"
 
 
 def _sentence(text: str) -> str:

@@ -55,7 +55,10 @@ class ObjectSpec:
         return math.hypot(hx, hy)
 
     def name(self, colour: str | None = None) -> str:
-        """"red cube": what instructions and labels call it."""
+        """What instructions and labels call it: "red cube"; the bowl and plate by kind alone
+        (unless recoloured)."""
+        if colour is None and not self.movable:
+            return self.kind
         return f"{colour or self.colour} {self.kind}"
 
 

@@ -27,7 +27,9 @@ import numpy as np
 from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
 from .suites import resolve_suites
 
-PHYSICS_HZ = 1000
+# The recorder's physics rate: 500 Hz (the twin's config allows 500..; it serves at 1000) halves
+# the physics cost; the expert's success and the controller's tracking are the same.
+PHYSICS_HZ = 500
 POLICY_HZ = 5.0  # Bridge's control rate
 RECORD_SEED0 = 1000
 RETRIES = 4
@@ -59,22 +61,24 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
 class _Worker:
     """Per-process state: the model, a renderer, the camera settings."""
 
-    def __init__(self, width: int, height: int, jpeg_quality: int):
+    def __init__(self, width: int, height: int, jpeg_quality: int, physics_hz: int):
         from .camera import Offscreen
         from .scene import CAMERA_NAME, build_model
         self.width, self.height, self.quality = width, height, jpeg_quality
-        self.model = build_model(PHYSICS_HZ, width, height)
+        self.model = build_model(physics_hz, width, height)
         self.offscreen = Offscreen(self.model, width, height, CAMERA_NAME)
 
 
 _W: _Worker | None = None
 
 
-def _init(width: int, height: int, jpeg_quality: int) -> None:
+def _init(width: int, height: int, jpeg_quality: int, physics_hz: int) -> None:
     global _W
+    # One rasteriser thread per worker: the workers are the parallelism (before GL loads).
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     from .serve import choose_gl
     choose_gl()
-    _W = _Worker(width, height, jpeg_quality)
+    _W = _Worker(width, height, jpeg_quality, physics_hz)
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -93,12 +97,13 @@ def _image_stats(frames: np.ndarray) -> dict:
 
 def record_job(job: RecordJob) -> tuple[RecordJob, EpisodeData | None, dict]:
     """One demonstration (retrying failed seeds), or None; and its timing."""
+    started, cpu = time.perf_counter(), time.process_time()
     for k in range(RETRIES + 1):
-        started = time.perf_counter()
         ep = _record(job, job.seed + 100000 * k)
         if ep is not None:
-            return job, ep, {"wall_s": time.perf_counter() - started, "retries": k}
-    return job, None, {"wall_s": 0.0, "retries": RETRIES + 1}
+            break
+    return job, ep, {"wall_s": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
+                     "retries": k}
 
 
 def _record(job: RecordJob, seed: int) -> EpisodeData | None:
@@ -160,7 +165,8 @@ def _proprio(state) -> np.ndarray:
 
 def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,
            height: int = 480, jpeg_quality: int = 90, noise_fraction: float = 0.3,
-           seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True) -> dict:
+           seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
+           physics_hz: int = PHYSICS_HZ) -> dict:
     """Records (or resumes recording) the dataset at `out`; returns the throughput report."""
     from .tasks import get_task
     jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction)
@@ -168,8 +174,8 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
     todo = jobs[writer.next_index:]
     bar = _progress(len(jobs), writer.next_index, progress)
-    started, frames, skipped = time.perf_counter(), 0, []
-    args = (width, height, jpeg_quality)
+    started, frames, skipped, cpu_s = time.perf_counter(), 0, [], 0.0
+    args = (width, height, jpeg_quality, physics_hz)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
         pool = ctx.Pool(workers, initializer=_init, initargs=args)
@@ -180,6 +186,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
         results = map(record_job, todo)
     try:
         for job, ep, timing in results:
+            cpu_s += timing["cpu_s"]
             if ep is None:
                 skipped.append(f"{job.task}@{job.seed}")
                 bar.update(1)
@@ -200,6 +207,11 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             "episodes_per_min": round(60 * done / max(wall, 1e-9), 2),
             "frames_per_s": round(frames / max(wall, 1e-9), 1),
             "projected_500_demos_min": round(500 * per_demo / 60, 1),
+            # The workers' own CPU time: what 500 demos cost on `workers` free cores (the wall
+            # figure above includes whatever else shares the CPU).
+            "cpu_s_per_demo": round(cpu_s / max(1, done), 2),
+            "projected_500_demos_free_cores_min": round(
+                500 * cpu_s / max(1, done) / max(1, min(workers, len(todo))) / 60, 1),
             "bytes": sum(p.stat().st_size for p in writer.root.rglob("*") if p.is_file())}
 
 
@@ -217,12 +229,16 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--noise", type=float, default=0.3, help="fraction with noise injection")
     parser.add_argument("--seed", type=int, default=RECORD_SEED0)
+    parser.add_argument("--physics-hz", type=int, default=PHYSICS_HZ)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from .serve import choose_gl
     choose_gl()
-    report = record(args.suite, args.episodes, args.out, args.workers,
-                    noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress)
+    report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
+                    noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
+                    physics_hz=args.physics_hz)
     print(json.dumps(report))
     return 0
 

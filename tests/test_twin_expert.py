@@ -13,7 +13,7 @@ from sim_twin.rollout import run_episode
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
 from sim_twin.sim import TwinSim
-from sim_twin.tasks import TASKS, get_task
+from sim_twin.tasks import LEGACY_TASKS, TASKS, get_task
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +21,8 @@ def model():
     return build_model(1000)
 
 
-@pytest.mark.parametrize("name", sorted(TASKS))
-def test_every_task_lays_out_reproducibly_and_starts_unsolved(model, name):
+@pytest.mark.parametrize("name", sorted(LEGACY_TASKS))  # suite tasks: test_twin_suites.py
+def test_every_legacy_task_lays_out_reproducibly_and_starts_unsolved(model, name):
     task = TASKS[name]
     a, b = task.layout(5), task.layout(5)
     assert all(np.array_equal(a[k], b[k]) for k in a)
@@ -31,7 +31,8 @@ def test_every_task_lays_out_reproducibly_and_starts_unsolved(model, name):
     sim.step(200)
     state = twin_state(sim)
     assert not state.success and state.task == name
-    for pose in state.objects.values():  # inside the safety workspace's x/y box
+    for body in sim.episode.on_table:  # inside the safety workspace's x/y box
+        pose = state.objects[body]
         assert 0.25 <= pose[0] <= 0.80 and -0.40 <= pose[1] <= 0.40
 
 

@@ -41,6 +41,8 @@ def add_commands(sub) -> None:
     rec.add_argument("--width", type=int, default=640, help="camera width, px")
     rec.add_argument("--height", type=int, default=480, help="camera height, px")
     rec.add_argument("--name", default="twin_demos", help="the dataset's key in the statistics")
+    rec.add_argument("--physics-hz", type=int, default=500,
+                     help="physics rate while recording (the twin serves at 1000)")
     rec.add_argument("--no-progress", action="store_true")
     rec.set_defaults(func=_record)
     st = tsub.add_parser("stats", help="per-tag update ratio and token length of a dataset's "
@@ -108,11 +110,14 @@ def _record(args) -> int:
     _twin_module("serve").choose_gl()
     report = _twin_module("record").record(
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
-        noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress)
+        noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
+        physics_hz=args.physics_hz)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "
-          f"{report['projected_500_demos_min']} min; {report['episodes_total']} in {args.out}, "
+          f"{report['projected_500_demos_min']} min at this rate "
+          f"({report['projected_500_demos_free_cores_min']} min on {args.workers} free cores: "
+          f"{report['cpu_s_per_demo']} CPU-s a demo); {report['episodes_total']} in {args.out}, "
           f"{report['bytes'] / 1e6:.1f} MB")
     if report["skipped"]:
         print(f"skipped (the expert failed every retry): {', '.join(report['skipped'])}")

@@ -1,0 +1,133 @@
+"""The suites' registry (a smoke test per task), seeded episodes, the spatial rules, the OOD set,
+the staged expert in closed loop (one task of each kind) and noise injection."""
+
+import numpy as np
+import pytest
+
+from sim_twin.expert import Expert
+from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
+from sim_twin.rollout import NoiseParams, Perturber, run_episode
+from sim_twin.scene import build_model
+from sim_twin.services import parse_reset, twin_state
+from sim_twin.sim import TwinSim
+from sim_twin.suites import SUITES, TRAIN_SUITES, resolve_suites
+from sim_twin.tasks import TASKS
+
+SUITE_TASKS = sorted(n for n in TASKS if "/" in n)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(1000)
+
+
+@pytest.fixture(scope="module")
+def fast_model():
+    """The recorder's physics rate (500 Hz): the closed-loop tests run twice as fast."""
+    return build_model(500)
+
+
+def test_four_training_suites_of_five_tasks_and_an_ood_set():
+    assert TRAIN_SUITES == ("twin-spatial", "twin-object", "twin-goal", "twin-long")
+    assert not SUITES["twin-ood"].train and len(resolve_suites("all")) == 4
+    for suite in SUITES.values():
+        assert len(suite.tasks) >= 5
+        for task in suite.tasks:
+            assert task.name.startswith(suite.name + "/") and TASKS[task.name] is task
+            assert task.instruction and task.instruction == task.instruction.lower()
+    assert "pick_place_cube" in TASKS
+    assert all(len(t.stages) == 2 for t in SUITES["twin-long"].tasks)
+    with pytest.raises(KeyError, match="twin-goal"):
+        resolve_suites("twin-nope")
+
+
+@pytest.mark.parametrize("name", SUITE_TASKS)
+def test_every_suite_task_lays_out_a_reproducible_reachable_episode(model, name):
+    task = TASKS[name]
+    a, b, c = task.episode(11), task.episode(11), task.episode(12)
+    assert all(np.array_equal(a.poses[k], b.poses[k]) for k in POOL)
+    assert (a.camera_pos_m, a.light_scale, a.stages) == (b.camera_pos_m, b.light_scale, b.stages)
+    assert not np.array_equal(a.poses[a.on_table[0]], c.poses[c.on_table[0]])
+    assert a.camera_pos_m != c.camera_pos_m  # camera jitter, small
+    assert np.max(np.abs(np.subtract(a.camera_pos_m, (1.2, 0.0, 0.75)))) <= 0.02
+    assert 0.9 <= a.light_scale <= 1.1
+    for s in a.stages:
+        assert s.object in a.on_table and spec(s.object).movable
+        assert s.goal == "lift" or s.place in a.on_table
+    on = a.on_table
+    for i, p in enumerate(on):  # inside the safety box, no two footprints overlapping
+        x, y = a.poses[p][:2]
+        assert 0.30 <= x <= 0.75 and -0.35 <= y <= 0.35
+        for q in on[i + 1:]:
+            assert np.hypot(*(a.poses[p][:2] - a.poses[q][:2])) > spec(p).footprint_m + spec(q).footprint_m
+    sim = TwinSim(model, task, 11)
+    sim.step(300)
+    state = twin_state(sim)
+    assert not state.success and state.task == name and state.info["stages"]
+    for body in on:  # everything on the table stays there
+        assert state.objects[body][2] > -0.01
+
+
+@pytest.mark.parametrize("short,axis,larger", [("left_cube_bowl", 1, True),
+                                               ("right_cube_bowl", 1, False),
+                                               ("far_cube_plate", 0, True),
+                                               ("near_cube_plate", 0, False)])
+def test_spatial_targets_follow_the_layout(short, axis, larger):
+    task = SUITES["twin-spatial"].task(short)
+    for seed in range(8):
+        ep = task.episode(seed)
+        target = ep.stages[0].object
+        other = "red_cube_2" if target == "red_cube" else "red_cube"
+        diff = ep.poses[target][axis] - ep.poses[other][axis]
+        assert (diff > 0.05) if larger else (diff < -0.05)
+
+
+def test_goal_suite_shares_one_layout_per_seed():
+    tasks = SUITES["twin-goal"].tasks
+    first = tasks[0].episode(4)
+    for task in tasks[1:]:
+        ep = task.episode(4)
+        assert all(np.array_equal(ep.poses[k], first.poses[k]) for k in POOL)
+
+
+def test_ood_recolours_with_unseen_colours(model):
+    task = TASKS["twin-ood/purple_cube_bowl"]
+    sim = TwinSim(model, task, 3)
+    geoms = np.flatnonzero(model.geom_bodyid == model.body("yellow_cube").id)
+    assert np.allclose(model.geom_rgba[geoms[0]][:3], (0.55, 0.20, 0.70))
+    assert sim.episode.names["yellow_cube"] == "purple cube"
+    train = " ".join(t.instruction for n in TRAIN_SUITES for t in SUITES[n].tasks)
+    assert not any(c in train for c in UNSEEN_COLOURS) and "bottle" not in train
+    sim.reset(TASKS["pick_place_cube"], 3)  # the next episode gets the nominal colours back
+    assert np.allclose(model.geom_rgba[geoms[0]][:3], (0.92, 0.82, 0.12))
+
+
+def test_reset_takes_a_suite_task_id():
+    task, seed, _ = parse_reset(b'{"seed": 2, "task": "twin-long/stack_then_bowl"}', "pick_place_cube")
+    assert task == "twin-long/stack_then_bowl" and seed == 2
+
+
+@pytest.mark.parametrize("name,seed,noise", [("twin-object/bar_bowl", 1, False),
+                                             ("twin-goal/stack_blue_red", 2, True),
+                                             ("twin-long/bowl_then_lift", 3, False)])
+def test_expert_solves_each_kind_of_task(fast_model, name, seed, noise):
+    sim = TwinSim(fast_model, TASKS[name], seed)
+    result = run_episode(sim, Expert(), max_sim_s=40.0 * len(TASKS[name].stages),
+                         noise=NoiseParams(start_probability=0.3) if noise else None)
+    assert result.success, result
+    assert result.refused == 0
+    assert (result.perturbed_steps > 0) == noise
+
+
+def test_noise_bursts_are_seeded_and_stay_in_free_space_phases():
+    label = np.r_[0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    runs = []
+    for _ in range(2):
+        p = Perturber(NoiseParams(start_probability=0.5), seed=4)
+        runs.append([p("approach", label) for _ in range(30)])
+    assert all(np.array_equal(a, b) for a, b in zip(*runs))
+    assert any(not np.array_equal(a, label) for a in runs[0])
+    p = Perturber(NoiseParams(start_probability=1.0), seed=4)
+    assert np.array_equal(p("grasp", label), label)
+    off = p("approach", label) - label
+    assert np.linalg.norm(off[:3]) == pytest.approx(0.015) and not off[3:].any()
