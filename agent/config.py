@@ -35,8 +35,9 @@ class BusConfig:
     anchor: str = "tcp/127.0.0.1:7448"
     # Extra endpoints every worker connects to (a router on another host, say).
     connect: tuple[str, ...] = ()
-    # Zenoh link lease: a frozen or killed worker's liveliness token disappears after this.
-    lease_ms: int = 1000
+    # Zenoh link lease: a killed worker's liveliness token disappears at once (the link
+    # closes), a frozen one's after this. 500 ms keeps a frozen worker's detection under 1 s.
+    lease_ms: int = 500
     # A Zenoh JSON5 config file merged under these settings (TLS, access control).
     zenoh_config: str = ""
 

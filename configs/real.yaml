@@ -6,7 +6,7 @@ robot: panda1
 bus:
   mode: peer
   anchor: tcp/127.0.0.1:7448
-  lease_ms: 1000
+  lease_ms: 500
   # Multi-host (reasoning worker on a GPU host): also connect to the robot PC's router
   #   connect: [tcp/127.0.0.1:7450]
   # and run `ecot-agent router --zenoh-config configs/zenoh/robot-pc-router.json5`.

@@ -3,7 +3,7 @@ mode: sim
 robot: panda1
 bus:
   anchor: tcp/127.0.0.1:7448
-  lease_ms: 1000
+  lease_ms: 500
 arm:
   endpoint: tcp/127.0.0.1:7447
   name: panda

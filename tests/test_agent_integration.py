@@ -43,7 +43,7 @@ def test_expert_episode_succeeds_and_logs(tmp_path):
         assert part in joined, f"{part} missing from {sorted(counts)}"
 
 
-def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
+def test_killed_policy_holds_within_half_a_second_restarts_and_finishes(tmp_path):
     cfg = write_config(tmp_path, episodes={"count": 1, "max_duration_s": 40.0})
     import yaml
     conf = yaml.safe_load(cfg.read_text())
@@ -72,21 +72,24 @@ def test_killed_policy_holds_within_half_a_second_and_restarts(tmp_path):
         assert still - t_kill < 0.5, f"held after {still - t_kill:.3f} s"
         # ...and stays held while the worker is away (its restart takes longer than this).
         assert max(v for t, v in series if still < t < t_kill + 1.2) < 0.002
-        # ...and stays held until the worker is back.
+        # The supervisor restarts it; it gets the instruction again and finishes the task.
         while time.monotonic() < deadline and read_pids(run_dir)["policy"]["pid"] == pid:
             time.sleep(0.1)
         assert read_pids(run_dir)["policy"]["restarts"] == 1
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err[-3000:]
+        assert json.loads(out)["success_rate"] == 1.0, out
     finally:
         if watcher is not None:
             watcher.close()
             twin.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except Exception:
-            proc.kill()
-            raise
-    assert proc.returncode is not None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except Exception:
+                proc.kill()
+                raise
 
 
 def run_with_port_taken(tmp_path, section: str, key: str, timeout: float):

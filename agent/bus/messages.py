@@ -243,6 +243,13 @@ class ExecutorStatus(Message):
     ee_pose: tuple[float, ...] = ()
     ee_speed_mps: float = 0.0
     gripper_width_m: float = 0.0
+    # Actions dropped: older or equal sequence numbers, another episode's, implausible jumps.
+    old_seq: int = 0
+    other_episode: int = 0
+    seq_jumps: int = 0
+    engage_failures: int = 0
+    # How late the scheduled ticks ran, over the last 500: {"p50", "p99", "max"} in ms.
+    tick_late_ms: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

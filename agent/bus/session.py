@@ -99,7 +99,7 @@ class Bus:
             try:
                 msg = decode(sample.payload.to_bytes(), cls)
             except MessageError as e:
-                self._count_malformed(k, e)
+                self.count_malformed(k, e)
                 return
             try:
                 callback(msg, k)
@@ -110,7 +110,8 @@ class Bus:
         self._entities.append(sub)
         return sub
 
-    def _count_malformed(self, key: str, error: Exception) -> None:
+    def count_malformed(self, key: str, error: Exception) -> None:
+        """Counts and (rate-limited) logs a payload on `key` that was not a valid message."""
         with self._lock:
             self.malformed[key] = self.malformed.get(key, 0) + 1
             now = time.monotonic()

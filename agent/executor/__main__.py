@@ -13,12 +13,13 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 
 import zenoh
 
 from safety import Safety
 
-from ..bus.messages import Action, EpisodeEvent, EStop
+from ..bus.messages import Action, EpisodeEvent, EStop, MessageError, decode
 from ..worker import WorkerContext, run_worker, worker_argv
 from .arm import ArmNotConnectedError, ArmSettings, FrankaArm
 from .core import Executor
@@ -26,6 +27,9 @@ from .core import Executor
 log = logging.getLogger("ecot.executor")
 
 STATUS_PERIOD_NS = 100_000_000  # 10 Hz
+# A new action wakes the loop for an off-schedule tick (no waiting up to a period), but never
+# sooner than this after the last tick: a flood of actions cannot take the loop over.
+MIN_TICK_GAP_NS = 5_000_000
 
 
 def _arm_settings(cfg) -> ArmSettings:
@@ -54,16 +58,21 @@ class ExecutorProcess:
     def __init__(self, ctx: WorkerContext, arm: FrankaArm, executor: Executor):
         self.ctx, self.arm, self.ex = ctx, arm, executor
         self.requests: queue.Queue = queue.Queue()
-        self.wake = threading.Event()  # cuts a tick's wait short (a lost policy)
+        self.wake = threading.Event()  # cuts a tick's wait short (a new action, a lost policy)
+        self._raw_action = None  # (payload, mono ns, wall ns) of the newest action, undecoded
+        self._raw_lock = threading.Lock()
+        self.lateness_ns: deque = deque(maxlen=500)  # scheduled ticks: now - deadline
         keys, bus = ctx.keys, ctx.bus
-        self.pub_command = bus.publisher(keys.command)
-        self.pub_event = bus.publisher(keys.safety_event)
+        # Never block the control loop on a slow subscriber (a frozen logger): drop instead.
+        self.pub_command = bus.publisher(keys.command, drop=True)
+        self.pub_event = bus.publisher(keys.safety_event, drop=True)
         self.pub_status = bus.publisher(keys.executor_status, drop=True)
 
     def wire(self) -> None:
         keys, bus, ex = self.ctx.keys, self.ctx.bus, self.ex
-        bus.subscribe(keys.action, Action,
-                      lambda m, k: ex.offer(m, time.monotonic_ns(), time.time_ns()))
+        # Actions are only stored here (no decoding on Zenoh's thread): the loop decodes the
+        # newest one, so a flood costs a copy per sample, not the loop's time.
+        self._action_sub = bus.session.declare_subscriber(keys.action, self._on_action)
         bus.subscribe(keys.episode, EpisodeEvent, self._on_episode)
         bus.subscribe(keys.estop, EStop, lambda m, k: ex.estop(m.reason, m.source))
         session = bus.session
@@ -79,11 +88,31 @@ class ExecutorProcess:
         elif msg.event == "end":
             self.requests.put(("disarm", "episode ended", None))
 
+    def _on_action(self, sample) -> None:
+        raw = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns())
+        with self._raw_lock:
+            self._raw_action = raw
+        self.wake.set()
+
+    def _take_action(self) -> None:
+        with self._raw_lock:
+            raw, self._raw_action = self._raw_action, None
+        if raw is None:
+            return
+        try:
+            msg = decode(raw[0], Action)
+        except MessageError as e:
+            self.ctx.bus.count_malformed(self.ctx.keys.action, e)
+            return
+        self.ex.offer(msg, raw[1], raw[2])
+
     def _on_policy_liveliness(self, sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             log.warning("policy worker's liveliness lost: braking")
             self.ex.policy_lost()
             self.wake.set()  # act now, not at the next tick
+        else:
+            self.ex.policy_back()  # a new policy process numbers its actions from 1 again
 
     def _on_query(self, verb):
         def handler(query):
@@ -96,7 +125,8 @@ class ExecutorProcess:
                 return
             done: queue.Queue = queue.Queue()
             if verb == "arm":
-                self.requests.put(("arm", bool(body.get("confirmed", False)), done))
+                # Only a JSON `true` confirms: "yes", 1 or [1] are not an operator's confirmation.
+                self.requests.put(("arm", body.get("confirmed") is True, done))
             else:
                 self.requests.put(("disarm", str(body.get("reason", "operator")), done))
             try:
@@ -128,26 +158,40 @@ class ExecutorProcess:
             self.pub_event.put(e.encode())
 
     def loop(self) -> None:
+        """Ticks on a fixed schedule (monotonic clock, overruns counted), and off schedule
+        when a new action or a lost policy wakes it."""
         period_ns = int(1e9 / self.ctx.cfg.executor.rate_hz)
-        next_ns = time.monotonic_ns()
+        next_ns = last_tick = time.monotonic_ns()
         next_status = next_ns
         while not self.ctx.stopping.is_set():
-            answers = self._serve_requests()
+            self.wake.wait(max(0, next_ns - time.monotonic_ns()) / 1e9)
+            self.wake.clear()
             now = time.monotonic_ns()
+            if now >= next_ns:
+                self.lateness_ns.append(now - next_ns)
+                next_ns += period_ns
+                if now >= next_ns:  # a whole period missed
+                    self.ex.counters["overruns"] += 1
+                    next_ns = now + period_ns
+            elif now - last_tick < MIN_TICK_GAP_NS:
+                continue
+            last_tick = now
+            answers = self._serve_requests()
+            self._take_action()
             self._publish(self.ex.tick(now))
             for done, error in answers:
                 done.put(error)
             if now >= next_status:
-                self.pub_status.put(self.ex.status(now, self.ctx.bus.total_malformed()).encode())
+                self._publish_status(now)
                 next_status = now + STATUS_PERIOD_NS
-            next_ns += period_ns
-            late = time.monotonic_ns() - next_ns
-            if late > 0:
-                self.ex.counters["overruns"] += 1
-                next_ns = time.monotonic_ns()
-            else:
-                self.wake.wait(-late / 1e9)
-                self.wake.clear()
+
+    def _publish_status(self, now: int) -> None:
+        late = sorted(self.lateness_ns)
+        stats = {"p50": late[len(late) // 2], "p99": late[int(len(late) * 0.99)],
+                 "max": late[-1]} if late else {"p50": 0, "p99": 0, "max": 0}
+        msg = self.ex.status(now, self.ctx.bus.total_malformed(),
+                             {k: v / 1e6 for k, v in stats.items()})
+        self.pub_status.put(msg.encode())
 
     def shutdown(self) -> None:
         self.ex.disarm("executor shutting down")
@@ -155,6 +199,7 @@ class ExecutorProcess:
         for q in self._queryables:
             q.undeclare()
         self._liveliness.undeclare()
+        self._action_sub.undeclare()
 
 
 def body(ctx: WorkerContext) -> None:

@@ -107,6 +107,15 @@ class FrankaArm:
                 targets.stop()
             except Exception as e:  # the node may have ended the session already
                 log.warning("brake: %s", e)
+        # The node pauses its state while it settles: wait for a fresh one, so the safety
+        # layer judges the arm by its state after the stop, not by the last one before it.
+        stopped_ns = time.monotonic_ns()
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            r = self.reading()
+            if r is not None and r.received_ns > stopped_ns:
+                return
+            time.sleep(0.002)
 
     def disengage(self) -> None:
         """Stops the session and gives the lease back; safe to call in any state."""

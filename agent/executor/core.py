@@ -21,6 +21,9 @@ from ..bus.messages import Action, Command, ExecutorStatus, SafetyEvent, now_ns
 
 log = logging.getLogger("ecot.executor")
 
+# A sequence number further than this past the last one is not the policy counting: it is
+# refused (and not remembered), so a single bogus message cannot silence the policy.
+MAX_SEQ_JUMP = 100_000
 # Across hosts the monotonic clocks are unrelated: an action whose monotonic age is outside
 # this window is aged by the wall clocks instead.
 SAME_HOST_AGE_NS = 10_000_000_000
@@ -47,7 +50,7 @@ class Executor:
         self._brake_now = False
         self.braked = False  # armed, session stopped by our brake; a fresh action resumes it
         self.counters = {"ticks": 0, "overruns": 0, "old_seq": 0, "other_episode": 0,
-                         "engage_failures": 0}
+                         "seq_jumps": 0, "engage_failures": 0}
 
     # -- inputs (any thread) -----------------------------------------------------------------
 
@@ -57,8 +60,12 @@ class Executor:
             if self.episode_id and action.episode_id != self.episode_id:
                 self.counters["other_episode"] += 1
                 return
-            if action.seq <= self._last_seq.get(action.source, -1):
+            last = self._last_seq.get(action.source)
+            if last is not None and action.seq <= last:
                 self.counters["old_seq"] += 1
+                return
+            if last is not None and action.seq - last > MAX_SEQ_JUMP:
+                self.counters["seq_jumps"] += 1
                 return
             self._last_seq[action.source] = action.seq
             self._newest = action
@@ -72,6 +79,11 @@ class Executor:
         self.safety.hold("policy lost")
         with self._lock:
             self._brake_now = True
+
+    def policy_back(self) -> None:
+        """A (new) policy process is up: its sequence numbers start afresh."""
+        with self._lock:
+            self._last_seq.clear()
 
     def set_episode(self, episode_id: str) -> None:
         with self._lock:
@@ -185,7 +197,7 @@ class Executor:
         return SafetyEvent(t_mono_ns=now, t_wall_ns=wall, kind=kind, detail=e.detail,
                            source="executor", requested=_floats(e.requested), sent=_floats(e.sent))
 
-    def status(self, now: int, malformed: int) -> ExecutorStatus:
+    def status(self, now: int, malformed: int, lateness_ms: dict | None = None) -> ExecutorStatus:
         r = self.arm.reading()
         _, wall = now_ns()
         c = self.counters
@@ -196,6 +208,8 @@ class Executor:
             episode_id=self.episode_id,
             last_action_seq=self._last.seq if self._last is not None else -1,
             ticks=c["ticks"], overruns=c["overruns"], stale_drops=stale, malformed=malformed,
+            old_seq=c["old_seq"], other_episode=c["other_episode"], seq_jumps=c["seq_jumps"],
+            engage_failures=c["engage_failures"], tick_late_ms=dict(lateness_ms or {}),
             ee_pose=_pose7(Pose(r.position_m, r.quat_xyzw)) if r is not None else (),
             ee_speed_mps=float(r.speed_mps) if r is not None else 0.0,
             gripper_width_m=float(r.gripper_width_m) if r is not None else 0.0)

@@ -23,6 +23,7 @@ from ..config import AgentConfig
 log = logging.getLogger("ecot.supervisor")
 
 REARM_EVERY_S = 1.0
+ARM_RETRY_S = 3.0  # how long the sim supervisor keeps asking the executor to arm
 
 
 class EpisodeError(RuntimeError):
@@ -60,6 +61,8 @@ class EpisodeRunner:
         self._success = False
         self._executor_state = ""
         self._instruction_seq = 0
+        self._instruction: Instruction | None = None  # the running episode's
+        health.on_change(self._on_health)
         bus.subscribe(keys.action, Action, self._on_action)
         bus.subscribe(keys.executor_status, ExecutorStatus, self._on_status)
         if on_trace is not None:
@@ -83,6 +86,17 @@ class EpisodeRunner:
         with self._lock:
             if msg.episode_id == self._episode and msg.success:
                 self._success = True
+
+    def _on_health(self, worker: str, alive: bool) -> None:
+        """A restarted policy has missed the instruction: send it again (without a reset)."""
+        with self._lock:
+            current = self._instruction
+        if worker == "policy" and alive and current is not None:
+            self._instruction_seq += 1
+            self.bus.publish(self.keys.instruction, Instruction(
+                seq=self._instruction_seq, episode_id=current.episode_id, text=current.text,
+                t_wall_ns=time.time_ns(), reset=False))
+            log.info("policy is back: instruction sent again")
 
     # -- verbs -------------------------------------------------------------------------------
 
@@ -135,11 +149,16 @@ class EpisodeRunner:
         time.sleep(0.2)  # the logger opens the file, the executor learns the episode id
         rearmed = self._arm_for_episode()
         self._instruction_seq += 1
-        self.bus.publish(self.keys.instruction, Instruction(
-            seq=self._instruction_seq, episode_id=episode_id, text=instruction, t_wall_ns=wall))
+        msg = Instruction(seq=self._instruction_seq, episode_id=episode_id, text=instruction,
+                          t_wall_ns=wall)
+        with self._lock:
+            self._instruction = msg
+        self.bus.publish(self.keys.instruction, msg)
         t0 = time.monotonic()
         reason, rearmed = self._wait_episode(t0, rearmed)
         duration = time.monotonic() - t0
+        with self._lock:
+            self._instruction = None
         self.disarm(f"episode {reason}")
         with self._lock:
             success, steps = (self._success if cfg.mode == "sim" else None), self._steps
@@ -155,10 +174,15 @@ class EpisodeRunner:
         if not self.cfg.executor.arm_on_start:
             log.warning("waiting for the operator to arm: run `ecot-agent arm --config ...`")
             return 0
-        error = self.arm()
-        if error:
-            raise EpisodeError(f"the executor would not arm: {error}")
-        return 0
+        deadline = time.monotonic() + ARM_RETRY_S
+        while True:  # a refusal for a passing reason (a state gap after the reset) is retried
+            error = self.arm()
+            if not error:
+                return 0
+            if time.monotonic() > deadline or self.stopping.is_set():
+                raise EpisodeError(f"the executor would not arm: {error}")
+            log.info("arming refused (%s); retrying", error)
+            time.sleep(0.2)
 
     def _wait_episode(self, t0: float, rearmed: int) -> tuple[str, int]:
         limit = self.cfg.episodes.max_duration_s

@@ -16,6 +16,7 @@ class HealthTracker:
         self._cv = threading.Condition()
         self._alive: set[str] = set()
         self.lost: dict[str, int] = {}  # worker -> times its token went away
+        self._listeners: list = []  # callback(name, alive), on Zenoh's thread
         self._sub = session.liveliness().declare_subscriber(
             keys.health_all, self._on_sample, history=True)
 
@@ -28,6 +29,14 @@ class HealthTracker:
                 self._alive.discard(name)
                 self.lost[name] = self.lost.get(name, 0) + 1
             self._cv.notify_all()
+            listeners = list(self._listeners)
+        for callback in listeners:
+            callback(name, sample.kind == zenoh.SampleKind.PUT)
+
+    def on_change(self, callback) -> None:
+        """`callback(worker, alive)` whenever a token appears or goes; it must return quickly."""
+        with self._cv:
+            self._listeners.append(callback)
 
     def alive(self, name: str) -> bool:
         with self._cv:
