@@ -131,6 +131,8 @@ class DatasetWriter:
         # Ordered writes: the complete episodes are the prefix 0..n-1.
         self.episodes = [e for i, e in enumerate(self.episodes) if e["episode_index"] == i]
         self._rewrite_lines("episodes.jsonl", self.episodes)
+        for path in episode_paths(self.root)[len(self.episodes):]:
+            path.unlink()  # renamed in, but killed before its line: recorded again
         kept = {e["episode_index"] for e in self.episodes}
         self._rewrite_lines("episodes_stats.jsonl", [
             e for e in _read_lines(self._meta("episodes_stats.jsonl")) if e["episode_index"] in kept])

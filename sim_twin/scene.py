@@ -9,6 +9,9 @@ Conventions (the twin's cell):
 - the TCP (`O_T_EE`) is the site `tcp` between the finger pads, z along the fingers (pointing
   down at the ready pose), x forward: a real cell sets the same frame with `set_EE`. This model's
   fingers are longer than the Franka Hand's, hence the grasp point rather than the flange + 0.1034 m.
+- rendering for a CPU rasteriser: no shadows, no reflections, no multisampling (`offsamples=0`:
+  4x cheaper a frame, ~7 ms at 640x480; a real camera has no MSAA either) and the arm's collision
+  hulls instead of its detailed meshes (`build_model(low_poly=True)`).
 """
 
 from __future__ import annotations
@@ -117,7 +120,7 @@ def scene_xml(physics_hz: int, width: int = 640, height: int = 480) -> str:
     return f"""<mujoco model="ecot_twin">
   {assets}
   <option timestep="{1.0 / physics_hz:.6f}" integrator="implicitfast" cone="elliptic" impratio="5"/>
-  <visual><quality shadowsize="0"/><global offwidth="{max(width, 640)}" offheight="{max(height, 480)}"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{max(width, 640)}" offheight="{max(height, 480)}"/>
     <headlight ambient="{HEADLIGHT_AMBIENT} {HEADLIGHT_AMBIENT} {HEADLIGHT_AMBIENT}"
                diffuse="{HEADLIGHT_DIFFUSE} {HEADLIGHT_DIFFUSE} {HEADLIGHT_DIFFUSE}" specular="0 0 0"/></visual>
   <default><default class="bowl"><geom mass="0.02" friction="1 0.02 0.001"/>

@@ -1,0 +1,136 @@
+"""The demonstration recorder end to end: a small dataset recorded for real (MuJoCo, rendering,
+labels), loaded back into arrays of the right shapes with reasoning that parses into every ECoT
+tag (the reasoner's parser); the labels' primitives and projections; the reasoning statistics;
+and a recorder killed mid-run that loses no completed episode."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from agent.reasoner import ecot
+from sim_twin import dataset
+from sim_twin.annotate import Camera, describe_move, move_vector
+from sim_twin.reasoning_stats import reasoning_stats, update_ratio
+
+W, H = 320, 240  # a small camera keeps the test fast; the shapes follow it
+LABEL_TAGS = [t for t in ecot.BRIDGE_ORDER if t != ecot.ACTION]
+MOVE_WORDS = {"move", "forward", "backward", "left", "right", "up", "down", "tilt", "rotate",
+              "clockwise", "counterclockwise", "close", "open", "gripper", "stop"}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from sim_twin.record import record
+    from sim_twin.serve import choose_gl
+    choose_gl()
+    out = tmp_path_factory.mktemp("demos")
+    report = record("twin-goal", 2, str(out), workers=1, width=W, height=H, noise_fraction=0.5,
+                    seed0=5, progress=False)
+    assert report["episodes_written"] == 2 and not report["skipped"]
+    return out
+
+
+def test_dataset_loads_back_into_arrays_with_parseable_reasoning(demos):
+    info = json.loads((demos / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v2.1" and info["fps"] == 5.0 and info["total_episodes"] == 2
+    assert info["features"]["observation.images.front"]["shape"] == [H, W, 3]
+    for index in range(2):
+        ep = dataset.load_episode(demos, index)
+        n = len(ep["action"])
+        assert n > 20
+        assert ep["images"].shape == (n, H, W, 3) and ep["images"].dtype == np.uint8
+        assert ep["images_224"].shape == (n, 224, 224, 3)
+        assert ep["state"].shape == (n, 7) and ep["action"].shape == (n, 7)
+        assert np.all(np.abs(ep["action_normalized"][:, :6]) <= 1.0)
+        assert set(np.unique(ep["action"][:, 6])) <= {0.0, 1.0}  # gripper: 1 open, not rescaled
+        assert len(ep["reasoning"]) == n
+        for text in ep["reasoning"]:
+            trace = ecot.parse_trace(text)
+            assert list(trace.tags) == LABEL_TAGS and all(trace.get(t) for t in LABEL_TAGS)
+            boxes = ecot.parse_boxes(trace.get(ecot.VISIBLE))
+            assert len(boxes) >= 3 and all(0 <= v <= 255 for _, b in boxes for v in b)
+            assert all(b[0] <= b[2] and b[1] <= b[3] for _, b in boxes)
+            points = ecot.parse_gripper(trace.get(ecot.GRIPPER))
+            assert len(points) == 5 and all(0 <= v <= 255 for p in points for v in p)
+            assert set(trace.get(ecot.MOVE).replace(",", " ").split()) <= MOVE_WORDS
+            assert trace.get(ecot.PLAN).startswith("1. ")
+        assert ecot.parse_trace(ep["reasoning"][0]).get(ecot.TASK) == \
+            ep["instruction"][0].upper() + ep["instruction"][1:] + "."
+
+
+def test_statistics_files_follow_openvla_and_lerobot(demos):
+    stats = json.loads((demos / "dataset_statistics.json").read_text())
+    s = stats["twin_demos"]
+    assert set(s["action"]) == {"mean", "std", "max", "min", "q01", "q99", "mask"}
+    assert s["action"]["mask"] == [True] * 6 + [False] and len(s["proprio"]["q99"]) == 7
+    lines = (demos / "meta" / "episodes.jsonl").read_text().splitlines()
+    assert s["num_trajectories"] == len(lines) == 2
+    assert s["num_transitions"] == sum(json.loads(line)["length"] for line in lines)
+    from agent.reasoner.actions import load_stats  # the reasoner reads it as is
+    assert load_stats(demos / "dataset_statistics.json").q99.shape == (7,)
+
+
+def test_high_level_tags_change_far_less_than_low_level_ones(demos):
+    out = reasoning_stats(dataset.load_reasoning(demos))["tags"]
+    for high in ("TASK", "PLAN"):
+        for low in ("MOVE", "GRIPPER POSITION"):
+            assert out[high]["update_ratio_mean"] < 0.5 * out[low]["update_ratio_mean"]
+    assert out["GRIPPER POSITION"]["tokens_mean"] == 10  # whitespace: ten numbers
+    assert update_ratio([1, 2, 3, 4], [1, 2, 3, 4]) == 0.0 and update_ratio([1, 2], [3, 4]) == 1.0
+
+
+def test_move_primitives_are_ecots():
+    assert describe_move([1, 1, -1, 0, 0, 0, 0]) == "move forward left down"
+    assert describe_move([0, -1, 0, 0, 0, -1, -1]) == "move right, rotate clockwise, close gripper"
+    assert describe_move([0, 0, 0, 0, 1, 0, 0]) == "tilt up"
+    assert describe_move([0] * 7) == "stop"
+    labels = np.zeros((4, 7))
+    labels[:, 2], labels[:, 6] = -0.03, 1.0
+    assert list(move_vector(labels, 0)) == [0, 0, -1, 0, 0, 0, 0]
+    labels[2, 6] = 0.0  # the hand is told to close within the window
+    assert move_vector(labels, 0)[6] == -1
+
+
+def test_camera_projects_its_look_at_point_to_the_image_centre():
+    cam = Camera((1.2, 0.0, 0.75), (0.45, 0.0, 0.22), 65.0, 640, 480)
+    assert np.allclose(cam.project([[0.45, 0.0, 0.22]]), [[128, 128]], atol=1e-6)
+    left, right = cam.project([[0.45, 0.1, 0.22], [0.45, -0.1, 0.22]])
+    assert left[0] > 128 > right[0]  # facing the robot: its left is the image's right
+
+
+def test_a_killed_recorder_loses_no_completed_episode(tmp_path):
+    out = tmp_path / "demos"
+    cmd = [sys.executable, "-m", "sim_twin.record", "--suite", "twin-goal", "--episodes", "6",
+           "--workers", "1", "--out", str(out), "--no-progress", "--width", str(W),
+           "--height", str(H)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    episodes = out / "meta" / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if episodes.exists() and len(episodes.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)  # mid-episode: the third is being recorded
+    finally:
+        proc.kill()
+        proc.wait()
+    listed = [json.loads(line) for line in episodes.read_text().splitlines()]
+    assert len(listed) >= 2
+    for meta in listed:  # every episode the recorder completed is there, whole
+        ep = dataset.load_episode(out, meta["episode_index"], images=True)
+        assert len(ep["action"]) == meta["length"] == len(ep["images"])
+    paths = dataset.episode_paths(out)  # one more if the kill fell between rename and line
+    assert len(listed) <= len(paths) <= len(listed) + 1
+    assert all(dataset.read_table(p, ["action"])["action"] for p in paths)
+    from sim_twin.dataset import DatasetWriter
+    again = DatasetWriter(out, "twin_demos", 5.0, W, H, [])  # a restart resumes after them
+    assert again.next_index == len(listed)
+    assert not list(out.rglob("*.tmp"))
