@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -60,7 +61,10 @@ def run_mode(sched, frames, warmup: int) -> list:
     decisions = []
     sched.reset()
     for t, f in enumerate(frames):
-        decisions.append(sched.step(Observation(f, INSTRUCTION, t)))
+        cpu0 = time.process_time_ns()
+        d = sched.step(Observation(f, INSTRUCTION, t))
+        d.extra["cpu_ms"] = (time.process_time_ns() - cpu0) / 1e6
+        decisions.append(d)
     if hasattr(sched, "drain"):
         sched.drain()
     return decisions
@@ -69,7 +73,9 @@ def run_mode(sched, frames, warmup: int) -> list:
 def summarize(episodes: list[list], warmup: int) -> dict:
     timed = [d for ep in episodes for d in ep[warmup:]]
     lat = [d.latency_ms for d in timed]
-    return {"latency_ms": {"mean": float(np.mean(lat)), "std": float(np.std(lat)),
+    cpu = [d.extra["cpu_ms"] for d in timed]
+    return {"cpu_ms": {"mean": float(np.mean(cpu)), "std": float(np.std(cpu))},
+            "latency_ms": {"mean": float(np.mean(lat)), "std": float(np.std(lat)),
                            "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))},
             "tokens_generated": float(np.mean([d.tokens_generated for d in timed])),
             "tokens_processed": float(np.mean([d.tokens_processed for d in timed])),
@@ -117,7 +123,8 @@ def run(args) -> int:
     forced = base.scheduler.budget is not None
     budget = Budget() if forced else None
     frames = load_frames(args.frames, args.warmup + args.steps)
-    report = {"model": str(policy.ckpt_dir), "engine": args.engine, "frames": args.frames,
+    report = {"model": str(policy.ckpt_dir), "engine": args.engine,
+              "load_average_start": list(os.getloadavg()), "frames": args.frames,
               "steps": args.steps, "forced_step_lengths": forced, "modes": {}}
     from .schedulers import SCHEDULERS, make_scheduler
     episodes, quant = {m: [] for m in modes}, {}
@@ -145,6 +152,7 @@ def run(args) -> int:
     ref = report["modes"]["ecot"]
     for mode, res in report["modes"].items():
         res["speedup_vs_ecot"] = ref["latency_ms"]["mean"] / res["latency_ms"]["mean"]
+        res["cpu_speedup_vs_ecot"] = ref["cpu_ms"]["mean"] / res["cpu_ms"]["mean"]
     if "fast-exact" in report["modes"]:
         report["modes"]["fast-exact"]["identical_to_ecot"] = identical(
             ref["_decisions"], report["modes"]["fast-exact"]["_decisions"])
@@ -155,6 +163,7 @@ def run(args) -> int:
     for res in report["modes"].values():
         res.pop("_decisions")
     base.close()
+    report["load_average_end"] = list(os.getloadavg())
     print(json.dumps(report, indent=2) if args.json else table(report))
     return 0
 
@@ -180,15 +189,17 @@ def soak(sched, frames, duration_s: float) -> dict:
 
 def table(report: dict) -> str:
     rows = [f"model {report['model']}  engine {report['engine']}  frames {report['frames']}  "
-            f"steps {report['steps']}  forced step lengths {report['forced_step_lengths']}",
+            f"steps {report['steps']}  forced step lengths {report['forced_step_lengths']}  "
+            f"load average {report['load_average_start'][0]:.1f} -> {report['load_average_end'][0]:.1f}",
             f"{'mode':<11} {'mean ± std ms':>16} {'p50':>7} {'p95':>7} {'gen/step':>9} "
-            f"{'proc/step':>10} {'hits/step':>10} {'speedup':>8}  notes"]
+            f"{'proc/step':>10} {'hits/step':>10} {'speedup':>8} {'cpu ms':>7} {'cpu x':>6}  notes"]
     for mode, r in report["modes"].items():
         lat = r["latency_ms"]
         note = f"identical_to_ecot={r['identical_to_ecot']}" if "identical_to_ecot" in r else ""
         rows.append(f"{mode:<11} {lat['mean']:>8.0f} ± {lat['std']:<5.0f} {lat['p50']:>7.0f} "
                     f"{lat['p95']:>7.0f} {r['tokens_generated']:>9.0f} {r['tokens_processed']:>10.0f} "
-                    f"{r['cache_hit_tokens']:>10.0f} {r['speedup_vs_ecot']:>7.2f}x  {note}")
+                    f"{r['cache_hit_tokens']:>10.0f} {r['speedup_vs_ecot']:>7.2f}x "
+                    f"{r['cpu_ms']['mean']:>7.0f} {r['cpu_speedup_vs_ecot']:>5.2f}x  {note}")
     if "batching" in report:
         b = report["batching"]
         rows.append(f"one fast step, N+1 requests: decode slots static {b['static']['decode_slots']} "
