@@ -79,9 +79,12 @@ class VllmEngine(Engine):
     """`AsyncLLM` on its own event-loop thread; `submit` returns concurrent futures at once."""
     name = "vllm"
 
-    def __init__(self, policy, **opts):
+    def __init__(self, policy, cpu_threads: int = 1, **opts):
         super().__init__(policy)
         from vllm import AsyncEngineArgs
+
+        from .hf import set_cpu_threads
+        set_cpu_threads(policy, cpu_threads)  # the in-process encoder / verifier: leave vLLM the cores
         from vllm.v1.engine.async_llm import AsyncLLM
         self._prompts = _Prompts(policy)
         self._loop = asyncio.new_event_loop()
