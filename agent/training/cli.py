@@ -1,0 +1,144 @@
+"""`python -m agent.training` (and `ecot-agent twin train`): train the twin policy on a CPU."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+
+from .loop import TrainConfig
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="demonstrations directory (ecot-agent twin record)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, log, export/)")
+    p.add_argument("--steps", type=int, default=TrainConfig.steps, help="total optimiser steps")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr)
+    p.add_argument("--warmup", type=int, default=TrainConfig.warmup)
+    p.add_argument("--action-weight", type=float, default=TrainConfig.action_weight)
+    p.add_argument("--stale-prob", type=float, default=TrainConfig.stale_prob,
+                   help="share of action-only examples conditioned on an earlier step's trace")
+    p.add_argument("--threads", type=int, default=TrainConfig.threads)
+    p.add_argument("--no-bf16", action="store_true", help="fp32 instead of bf16 autocast")
+    p.add_argument("--log-every", type=int, default=TrainConfig.log_every)
+    p.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
+    p.add_argument("--val-episodes", type=int, default=TrainConfig.val_episodes)
+    p.add_argument("--max-episodes", type=int, default=0, help="0: all")
+    p.add_argument("--hidden", type=int, default=TrainConfig.hidden)
+    p.add_argument("--layers", type=int, default=TrainConfig.layers)
+    p.add_argument("--stop-after", type=int, default=0,
+                   help="stop after this many steps in this invocation (state saved; continue "
+                        "with --resume); the schedule still spans --steps")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def config_from_args(args) -> TrainConfig:
+    names = {f.name for f in fields(TrainConfig)}
+    kw = {k: v for k, v in vars(args).items() if k in names}
+    return TrainConfig(**kw, bf16=not args.no_bf16)
+
+
+def _tokenizer(out: Path, episodes, resume: bool):
+    from transformers import PreTrainedTokenizerFast
+    from agent.reasoner.tokenizer import build_tokenizer
+    from .data import tokenizer_texts
+    tdir = out / "tokenizer"
+    if (tdir / "tokenizer.json").exists():
+        return PreTrainedTokenizerFast.from_pretrained(tdir)
+    if resume:
+        raise FileNotFoundError(f"--resume: no {tdir}; start without --resume")
+    tok = build_tokenizer(texts=tokenizer_texts(episodes))
+    tok.save_pretrained(tdir)
+    return tok
+
+
+def _append(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+    from .data import load_steps
+    from .loop import Trainer, by_tag
+    from .report import plot_loss
+    cfg = config_from_args(args)
+    out = Path(cfg.out)
+    if (out / "state.pt").exists() and not args.resume:
+        print(f"{out}/state.pt exists: pass --resume to continue, or choose another --out",
+              file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    t_load = time.monotonic()
+    episodes, stats = load_steps(cfg.data, cfg.max_episodes or None)
+    if args.resume and (out / "episodes.json").exists():  # the same episodes as the first start
+        n = json.loads((out / "episodes.json").read_text())["n_episodes"]
+        episodes = episodes[:n]
+    (out / "episodes.json").write_text(json.dumps({"n_episodes": len(episodes)}))
+    tok = _tokenizer(out, episodes, args.resume)
+    trainer = Trainer(cfg, episodes, stats, tok)
+    resumed = args.resume and trainer.load_state()
+    log_path = out / "log.jsonl"
+    if not resumed:
+        log_path.unlink(missing_ok=True)
+        (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    print(f"{len(episodes)} episodes ({trainer.n_train_steps} training steps, "
+          f"{len(trainer.val)} held out), {trainer.n_params / 1e6:.2f} M parameters, "
+          f"loaded in {time.monotonic() - t_load:.0f} s; "
+          + (f"resumed at step {trainer.step}" if resumed else "from scratch"), flush=True)
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    import torch
+    sums, counts = torch.zeros(9), torch.zeros(9)
+    acc_loss, acc_n, acc_tokens, t_win = 0.0, 0, 0, time.monotonic()
+    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=args.no_progress, unit="step",
+               dynamic_ncols=True)
+    stop_at = trainer.step + args.stop_after if args.stop_after else cfg.steps
+    while trainer.step < min(cfg.steps, stop_at) and not stop["now"]:
+        loss, s, c, tokens = trainer.train_step()
+        sums, counts = sums + s, counts + c
+        acc_loss, acc_n, acc_tokens = acc_loss + loss, acc_n + 1, acc_tokens + tokens
+        bar.update(1)
+        if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
+            dt = time.monotonic() - t_win
+            row = {"step": trainer.step, "loss": round(acc_loss / acc_n, 4),
+                   "lr": round(trainer.opt.param_groups[0]["lr"], 6),
+                   "tokens_per_s": round(acc_tokens / dt), "loss_by_tag": by_tag(sums, counts),
+                   "time": time.time()}
+            _append(log_path, row)
+            bar.set_postfix(loss=row["loss"], act=row["loss_by_tag"].get("ACTION"),
+                            tok_s=row["tokens_per_s"])
+            sums, counts = torch.zeros(9), torch.zeros(9)
+            acc_loss, acc_n, acc_tokens, t_win = 0.0, 0, 0, time.monotonic()
+        if trainer.step % cfg.ckpt_every == 0 or trainer.step == cfg.steps:
+            _checkpoint(trainer, log_path, out, plot_loss)
+            t_win = time.monotonic()
+    bar.close()
+    if stop["now"] or trainer.step < cfg.steps:
+        _checkpoint(trainer, log_path, out, plot_loss)
+        print(f"stopped at step {trainer.step}: state saved, continue with --resume", flush=True)
+        return 0
+    print(f"done: step {trainer.step}; weights in {out / 'export'}", flush=True)
+    return 0
+
+
+def _checkpoint(trainer, log_path: Path, out: Path, plot_loss) -> None:
+    val = trainer.validate()
+    if val:
+        _append(log_path, {"step": trainer.step, **val, "time": time.time()})
+    trainer.save_state()
+    trainer.export()
+    plot_loss(log_path, out / "loss.png")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agent.training", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

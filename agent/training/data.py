@@ -1,0 +1,180 @@
+"""Demonstrations -> ECoT training sequences (token ids, labels, tag of every label).
+
+One sequence per recorded step, exactly as the reasoner's schedulers build requests:
+
+    [BOS] + prompt_text(instruction) + TAG_1 content_1 ... TAG_8 content_8 + ACTION a_1..a_7 + EOS
+
+(the image's 64 embeddings are inserted after BOS by `TwinPolicy.forward`). Contents are
+tokenised per tag as `" " + text`, which is what a trained model emits after a tag id; labels
+cover the trace and the action, never the prompt. Every label carries a group: the tag whose
+content it belongs to (the next tag's id, which ends a step at run time, counts to the step it
+ends), or ACTION for the 7 action ids and EOS.
+
+A "stale" example (probability `stale_prob`) pairs the current image and action with the trace
+of an earlier step of the same episode and labels only the action: what the Fast ECoT modes ask
+of the model (the action conditioned on reasoning from the previous step).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.reasoner import ecot
+from agent.reasoner.actions import ActionTokenizer
+
+IGNORE = -100
+GROUPS: tuple[str, ...] = tuple(t for t in ecot.BRIDGE_ORDER)  # ACTION last
+GROUP_INDEX = {t: i for i, t in enumerate(GROUPS)}
+IMAGE_KEY = "observation.images.front_224"
+
+
+@dataclass
+class Step:
+    episode: int
+    t: int
+    image_jpeg: bytes
+    instruction: str
+    reasoning: str
+    action_norm: np.ndarray  # (7,) OpenVLA-normalised, gripper as is
+
+
+def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
+    q01, q99 = np.asarray(stats["q01"]), np.asarray(stats["q99"])
+    mask = np.asarray(stats["mask"], bool)
+    scaled = np.clip(2 * (action - q01) / np.maximum(q99 - q01, 1e-8) - 1, -1, 1)
+    return np.where(mask, scaled, action).astype(np.float32)
+
+
+def load_steps(root: str | Path, max_episodes: int | None = None) -> tuple[list[list[Step]], dict]:
+    """Every complete episode's steps (images kept as JPEG bytes) and dataset_statistics.json."""
+    import pyarrow.parquet as pq
+    root = Path(root)
+    stats = json.loads((root / "dataset_statistics.json").read_text())
+    act_stats = next(iter(stats.values()))["action"]
+    paths = sorted(root.glob("data/chunk-*/episode_*.parquet"))[:max_episodes]
+    if not paths:
+        raise FileNotFoundError(f"{root}: no episodes under data/chunk-*/ (record some with "
+                                "`ecot-agent twin record --out DIR`)")
+    episodes = []
+    for ei, path in enumerate(paths):
+        t = pq.read_table(path, columns=[IMAGE_KEY, "action", "reasoning",
+                                         "language_instruction"]).to_pydict()
+        acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
+        episodes.append([Step(ei, i, img["bytes"], instr, reas, acts[i]) for i, (img, instr, reas)
+                         in enumerate(zip(t[IMAGE_KEY], t["language_instruction"], t["reasoning"]))])
+    return episodes, stats
+
+
+def tokenizer_texts(episodes: list[list[Step]]) -> list[str]:
+    """The text the twin's BPE is trained on: every distinct trace and prompt."""
+    texts = {s.reasoning for ep in episodes for s in ep}
+    texts |= {ecot.prompt_text(s.instruction) for ep in episodes for s in ep[:1]}
+    return sorted(texts)
+
+
+class Encoder:
+    """Builds (ids, labels, groups) for one step; caches the per-text encodings."""
+
+    def __init__(self, tokenizer):
+        self.tok = tokenizer
+        self.actions = ActionTokenizer(len(tokenizer))
+        self.tag_id = {t: tokenizer.convert_tokens_to_ids(t) for t in ecot.TAGS}
+        for tag, tid in self.tag_id.items():
+            if not isinstance(tid, int) or tid == tokenizer.unk_token_id:
+                raise ValueError(f"the tokenizer has no single token for {tag!r}")
+        self._cache: dict[str, list[int]] = {}
+
+    def _enc(self, text: str) -> list[int]:
+        ids = self._cache.get(text)
+        if ids is None:
+            ids = self._cache[text] = self.tok.encode(text, add_special_tokens=False)
+        return ids
+
+    def trace_ids(self, reasoning: str) -> list[tuple[str, list[int]]]:
+        return [(tag, self._enc(" " + text) if text else [])
+                for tag, text in ecot.parse_trace(reasoning).steps if tag != ecot.ACTION]
+
+    def encode(self, step: Step, trace_from: Step | None = None):
+        """ids, labels, groups (group index per label, -1 where unlabelled)."""
+        prompt = [self.tok.bos_token_id] + self._enc(ecot.prompt_text(step.instruction))
+        ids, labels, groups = list(prompt), [IGNORE] * len(prompt), [-1] * len(prompt)
+        train_trace = trace_from is None
+        prev_group = -1
+        for tag, content in self.trace_ids((trace_from or step).reasoning):
+            g = GROUP_INDEX[tag]
+            # The tag id ends the previous step: it is that step's stop token.
+            ids.append(self.tag_id[tag])
+            labels.append(self.tag_id[tag] if train_trace and prev_group >= 0 else IGNORE)
+            groups.append(prev_group if train_trace and prev_group >= 0 else -1)
+            ids += content
+            labels += content if train_trace else [IGNORE] * len(content)
+            groups += [g if train_trace else -1] * len(content)
+            prev_group = g
+        ga = GROUP_INDEX[ecot.ACTION]
+        ids.append(self.tag_id[ecot.ACTION])
+        labels.append(self.tag_id[ecot.ACTION] if train_trace and prev_group >= 0 else IGNORE)
+        groups.append(prev_group if train_trace and prev_group >= 0 else -1)
+        act = self.actions.encode(step.action_norm) + [self.tok.eos_token_id]
+        ids += act
+        labels += act
+        groups += [ga] * len(act)
+        return ids, labels, groups
+
+
+def decode_image(blob: bytes) -> np.ndarray:
+    from PIL import Image
+    return np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), dtype=np.uint8)
+
+
+class Batcher:
+    """Seeded sampling of (step, stale?) pairs; the whole state is the numpy generator's."""
+
+    def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
+                 seed: int, stale_prob: float = 0.0, max_lag: int = 2):
+        self.steps = [s for ep in episodes for s in ep]
+        self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
+        self.stale_prob, self.max_lag = stale_prob, max_lag
+        self.rng = np.random.default_rng(seed)
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+    def sample(self):
+        idx = self.rng.integers(0, len(self.steps), self.batch_size)
+        stale = self.rng.random(self.batch_size) < self.stale_prob
+        lags = self.rng.integers(1, self.max_lag + 1, self.batch_size)
+        items = []
+        for i, s_, lag in zip(idx, stale, lags):
+            step = self.steps[i]
+            src = self.episodes[step.episode][step.t - lag] if s_ and step.t >= lag else None
+            items.append((step, src))
+        return collate(self.enc, items)
+
+
+def collate(enc: Encoder, items):
+    """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values."""
+    import torch
+    from agent.reasoner.models.twin import preprocess
+    seqs = [enc.encode(step, src) for step, src in items]
+    n = max(len(s[0]) for s in seqs)
+    pad = enc.tok.pad_token_id
+    ids = torch.full((len(seqs), n), pad, dtype=torch.long)
+    labels = torch.full((len(seqs), n), IGNORE, dtype=torch.long)
+    groups = torch.full((len(seqs), n), -1, dtype=torch.long)
+    mask = torch.zeros((len(seqs), n), dtype=torch.long)
+    for b, (i, l, g) in enumerate(seqs):
+        ids[b, :len(i)] = torch.tensor(i)
+        labels[b, :len(l)] = torch.tensor(l)
+        groups[b, :len(g)] = torch.tensor(g)
+        mask[b, :len(i)] = 1
+    pixels = torch.cat([preprocess(decode_image(step.image_jpeg).copy()) for step, _ in items])
+    return {"input_ids": ids, "attention_mask": mask, "labels": labels, "groups": groups,
+            "pixel_values": pixels}

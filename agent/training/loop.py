@@ -1,0 +1,210 @@
+"""The training loop: AdamW, warm-up + cosine, bf16 autocast on CPU, atomic checkpoints, exact
+resume (model, optimiser, step, every RNG), a JSONL log with the loss per reasoning tag.
+
+Files under `out/`:
+    tokenizer/            the BPE trained on the demonstrations' text (fixed at the first start)
+    state.pt              model + optimiser + step + RNG states (written to a temp file, renamed)
+    export/               the latest weights in the twin checkpoint layout (TwinPolicy.load)
+    log.jsonl             {"step", "loss", "loss_by_tag", "tokens_per_s", ...} and {"val_loss", ...}
+    loss.png              the loss curve (report.py)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from . import data as D
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str                    # the demonstrations directory (LeRobot v2.1 layout)
+    out: str                     # the run directory
+    steps: int = 3000            # total optimiser steps (a resumed run continues up to this)
+    batch_size: int = 16         # sequences per step
+    lr: float = 1e-3             # peak learning rate
+    min_lr: float = 1e-4         # the cosine ends here
+    warmup: int = 100            # linear warm-up steps
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    action_weight: float = 2.0   # loss weight of the 7 action tokens + EOS against a trace token
+    stale_prob: float = 0.15     # share of action-only examples on an earlier step's trace
+    seed: int = 0
+    threads: int = 2             # torch intra-op threads
+    bf16: bool = True            # bf16 autocast on CPU
+    log_every: int = 10
+    ckpt_every: int = 200
+    val_episodes: int = 6        # episodes held out for the validation loss
+    max_episodes: int = 0        # 0: all complete episodes
+    hidden: int = 256            # decoder width (head_dim 64)
+    layers: int = 4              # decoder layers
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    frac = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * frac))
+
+
+def split_episodes(episodes, n_val: int, seed: int):
+    """A seeded hold-out of whole episodes (never the only ones)."""
+    n_val = min(n_val, max(0, len(episodes) - 1))
+    val_idx = set(np.random.default_rng(seed + 7).choice(len(episodes), n_val, replace=False).tolist())
+    train = [ep for i, ep in enumerate(episodes) if i not in val_idx]
+    val = [ep for i, ep in enumerate(episodes) if i in val_idx]
+    return train, val
+
+
+def renumber(episodes):
+    for ei, ep in enumerate(episodes):
+        for s in ep:
+            s.episode = ei
+    return episodes
+
+
+def losses(model, batch, action_weight: float, bf16: bool):
+    """(weighted mean loss, per-group CE sums, per-group counts, tokens run)."""
+    import torch
+    import torch.nn.functional as F
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(batch["input_ids"], batch["pixel_values"], batch["attention_mask"])
+    n_img = out.logits.shape[1] - batch["input_ids"].shape[1]
+    logits = out.logits[:, n_img:-1].float()     # position of ids[j] predicts ids[j + 1]
+    labels, groups = batch["labels"][:, 1:], batch["groups"][:, 1:]
+    ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1),
+                         ignore_index=D.IGNORE, reduction="none").view_as(labels)
+    valid = labels != D.IGNORE
+    w = valid.float() * torch.where(groups == D.GROUP_INDEX["ACTION:"], action_weight, 1.0)
+    loss = (ce * w).sum() / w.sum().clamp_min(1.0)
+    g = groups.clamp_min(0)
+    sums = torch.zeros(len(D.GROUPS)).scatter_add_(0, g[valid], ce[valid].detach())
+    counts = torch.zeros(len(D.GROUPS)).scatter_add_(0, g[valid], torch.ones_like(ce[valid]))
+    tokens = int(batch["attention_mask"].sum()) + n_img * labels.shape[0]
+    return loss, sums, counts, tokens
+
+
+def by_tag(sums, counts) -> dict:
+    return {D.GROUPS[i].rstrip(":"): round(float(sums[i] / counts[i]), 4)
+            for i in range(len(D.GROUPS)) if counts[i] > 0}
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, episodes, stats: dict, tokenizer, log=print):
+        import torch
+        from agent.reasoner.models.twin import TwinConfig, TwinPolicy
+        self.cfg, self.stats, self.tok, self.log = cfg, stats, tokenizer, log
+        self.out = Path(cfg.out)
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        random.seed(cfg.seed)
+        train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed)
+        self.enc = D.Encoder(tokenizer)
+        self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
+                                 cfg.stale_prob)
+        self.val = renumber(val)
+        heads = max(1, cfg.hidden // 64)
+        self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
+                                 layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden)
+        self.model = TwinPolicy(self.model_cfg).train()
+        decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
+        no_decay = [p for n, p in self.model.named_parameters() if p.ndim < 2]
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                      {"params": no_decay, "weight_decay": 0.0}],
+                                     lr=cfg.lr, betas=(0.9, 0.95), fused=False)
+        self.step = 0
+        self.n_train_steps = len(self.batcher.steps)
+
+    @property
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+    # -- checkpoints ---------------------------------------------------------------------
+
+    def save_state(self) -> None:
+        import torch
+        state = {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "step": self.step,
+                 "batcher": self.batcher.state(), "torch_rng": torch.get_rng_state(),
+                 "py_rng": random.getstate(), "np_rng": np.random.get_state(),
+                 "config": asdict(self.cfg)}
+        tmp = self.out / "state.pt.tmp"
+        torch.save(state, tmp)
+        os.replace(tmp, self.out / "state.pt")
+
+    def load_state(self) -> bool:
+        import torch
+        path = self.out / "state.pt"
+        if not path.exists():
+            return False
+        state = torch.load(path, weights_only=False)
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["opt"])
+        self.step = int(state["step"])
+        self.batcher.set_state(state["batcher"])
+        torch.set_rng_state(state["torch_rng"])
+        random.setstate(state["py_rng"])
+        np.random.set_state(state["np_rng"])
+        return True
+
+    def export(self, dest: Path | None = None) -> Path:
+        """The weights in the twin checkpoint layout, written aside and renamed in."""
+        dest = Path(dest or self.out / "export")
+        tmp = dest.with_name(dest.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.model.eval()
+        self.model.save(tmp, tokenizer=self.tok, stats=self.stats)
+        self.model.train()
+        meta = json.loads((tmp / "config.json").read_text())
+        meta["training"] = {"steps": self.step, "seed": self.cfg.seed, "data": self.cfg.data,
+                            "batch_size": self.cfg.batch_size, "train_steps_in_data": self.n_train_steps}
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+        old = dest.with_name(dest.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        if dest.exists():
+            dest.rename(old)
+        tmp.rename(dest)
+        shutil.rmtree(old, ignore_errors=True)
+        return dest
+
+    # -- one step --------------------------------------------------------------------------
+
+    def train_step(self):
+        import torch
+        for group in self.opt.param_groups:
+            group["lr"] = lr_at(self.cfg, self.step)
+        batch = self.batcher.sample()
+        loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.opt.step()
+        self.step += 1
+        return float(loss.detach()), sums, counts, tokens
+
+    def validate(self, max_items: int = 64) -> dict:
+        import torch
+        steps = [s for ep in self.val for s in ep]
+        if not steps:
+            return {}
+        rng = np.random.default_rng(self.cfg.seed + 11)  # the same items every time
+        pick = [steps[i] for i in rng.choice(len(steps), min(max_items, len(steps)), replace=False)]
+        sums, counts, total, n = torch.zeros(len(D.GROUPS)), torch.zeros(len(D.GROUPS)), 0.0, 0
+        self.model.eval()
+        with torch.no_grad():
+            for i in range(0, len(pick), self.cfg.batch_size):
+                batch = D.collate(self.enc, [(s, None) for s in pick[i:i + self.cfg.batch_size]])
+                loss, s, c, _ = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
+                sums += s
+                counts += c
+                total, n = total + float(loss), n + 1
+        self.model.train()
+        return {"val_loss": round(total / n, 4), "val_loss_by_tag": by_tag(sums, counts)}

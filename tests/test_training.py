@@ -1,0 +1,114 @@
+"""The twin policy's trainer: sequences match the reasoner's request layout, a few steps lower
+the loss on a tiny dataset, and --resume continues exactly where an uninterrupted run would be."""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+from argparse import Namespace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("pyarrow")
+
+from agent.reasoner import ecot  # noqa: E402
+from agent.reasoner.corpus import random_steps  # noqa: E402
+
+
+def _jpeg(rgb: np.ndarray) -> bytes:
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Three short episodes in the recorder's layout (sim_twin.dataset's writer)."""
+    from sim_twin.dataset import DatasetWriter, EpisodeData
+    root = tmp_path_factory.mktemp("demos")
+    rng = random.Random(0)
+    instrs = ["put the red cube in the bowl", "pick up the green cube", "stack the cubes"]
+    w = DatasetWriter(root, "twin_demos", fps=5, width=64, height=48, tasks=instrs)
+    for e, instr in enumerate(instrs):
+        n = 5
+        imgs = [np.full((224, 224, 3), 40 * e + 10 * t, np.uint8) for t in range(n)]
+        act = np.random.default_rng(e).uniform(-0.03, 0.03, (n, 7)).astype(np.float32)
+        act[:, 6] = (np.arange(n) < 3).astype(np.float32)
+        w.write(EpisodeData(
+            task=f"twin-goal/t{e}", instruction=instr, seed=e,
+            images_jpeg=[_jpeg(np.zeros((48, 64, 3), np.uint8))] * n,
+            images_224_jpeg=[_jpeg(i) for i in imgs], state=np.zeros((n, 7), np.float32),
+            action=act, action_executed=act,
+            reasoning=[ecot.format_trace(random_steps(rng)) for _ in range(n)],
+            phase=["approach"] * n, image_stats={}, extra={"suite": "twin-goal"}))
+    return root
+
+
+def _args(data, out, steps, resume=False, **kw):
+    base = dict(data=str(data), out=str(out), steps=steps, resume=resume, seed=0, batch_size=4,
+                lr=3e-3, warmup=2, action_weight=2.0, stale_prob=0.25, threads=1, no_bf16=True,
+                log_every=1, ckpt_every=100, val_episodes=1, max_episodes=0, hidden=64, layers=1,
+                no_progress=True, stop_after=0)
+    base.update(kw)
+    return Namespace(**base)
+
+
+def test_sequence_layout_matches_the_reasoner(tiny_data):
+    """ids = [BOS] + prompt + tag/content pairs + ACTION + 7 action ids + EOS; labels never on
+    the prompt; the ACTION group is the 7 action ids and EOS."""
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import GROUP_INDEX, IGNORE, Encoder, load_steps
+    episodes, _ = load_steps(tiny_data)
+    tok = build_tokenizer()
+    enc = Encoder(tok)
+    step = episodes[0][1]
+    ids, labels, groups = enc.encode(step)
+    prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(step.instruction),
+                                             add_special_tokens=False)
+    assert ids[:len(prompt)] == prompt and set(labels[:len(prompt)]) == {IGNORE}
+    assert ids[len(prompt)] == enc.tag_id[ecot.TASK]
+    assert ids[-1] == tok.eos_token_id and ids[-9] == enc.tag_id[ecot.ACTION]
+    assert all(enc.actions.is_action(i) for i in ids[-8:-1])
+    assert [g for g in groups if g == GROUP_INDEX[ecot.ACTION]] == [GROUP_INDEX[ecot.ACTION]] * 8
+    text = tok.decode(ids[len(prompt):-9])
+    assert ecot.parse_trace(text).steps == ecot.parse_trace(step.reasoning).steps
+    # A stale example: the action of this step on the previous step's trace, action labels only.
+    ids2, labels2, _ = enc.encode(step, episodes[0][0])
+    assert ids2[-8:] == ids[-8:]
+    assert sum(lab != IGNORE for lab in labels2) == 8
+
+
+def test_training_lowers_the_loss_and_resume_is_exact(tiny_data, tmp_path):
+    from agent.training.cli import run
+    from agent.training.report import read_log
+    from agent.reasoner.models.twin import TwinPolicy
+
+    assert run(_args(tiny_data, tmp_path / "a", steps=12)) == 0
+    rows = [r for r in read_log(tmp_path / "a" / "log.jsonl") if "loss" in r]
+    assert len(rows) == 12
+    assert np.mean([r["loss"] for r in rows[-3:]]) < np.mean([r["loss"] for r in rows[:3]])
+    assert "ACTION" in rows[0]["loss_by_tag"] and "PLAN" in rows[0]["loss_by_tag"]
+    assert (tmp_path / "a" / "loss.png").stat().st_size > 1000
+    model = TwinPolicy.load(tmp_path / "a" / "export")
+    assert json.loads((tmp_path / "a" / "export" / "config.json").read_text())["training"]["steps"] == 12
+
+    # Interrupted at step 6, resumed to 12: the same losses as the straight run.
+    assert run(_args(tiny_data, tmp_path / "b", steps=12, stop_after=6)) == 0
+    assert run(_args(tiny_data, tmp_path / "b", steps=12, resume=True)) == 0
+    resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
+    assert [r["step"] for r in resumed] == list(range(1, 13))
+    assert [r["loss"] for r in resumed] == pytest.approx([r["loss"] for r in rows], abs=1e-4)
+    a = TwinPolicy.load(tmp_path / "a" / "export").state_dict()
+    b = TwinPolicy.load(tmp_path / "b" / "export").state_dict()
+    assert all(np.allclose(a[k].numpy(), b[k].numpy(), atol=1e-6) for k in a)
+    assert model is not None
+
+
+def test_refuses_to_overwrite_a_run(tiny_data, tmp_path):
+    from agent.training.cli import run
+    assert run(_args(tiny_data, tmp_path / "c", steps=1)) == 0
+    assert run(_args(tiny_data, tmp_path / "c", steps=2)) == 2
