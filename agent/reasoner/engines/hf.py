@@ -82,7 +82,7 @@ class ContinuousEngine(Engine):
 
     def __init__(self, policy, num_blocks: int = 1024, page_size: int = 16,
                  max_batch_tokens: int = 2048, prefix_sharing: bool = True, cpu_threads: int = 1,
-                 use_cuda_graph: bool = False):
+                 use_cuda_graph: bool = False, auto_switch_to_flash: bool = False):
         super().__init__(policy)
         set_cpu_threads(policy, cpu_threads)
         from transformers import GenerationConfig
@@ -93,7 +93,9 @@ class ContinuousEngine(Engine):
                                        max_batch_tokens=max_batch_tokens,
                                        allow_block_sharing=prefix_sharing,
                                        # the image lookup is data-dependent: no graph capture
-                                       use_cuda_graph=use_cuda_graph)
+                                       use_cuda_graph=use_cuda_graph,
+                                       # no kernel download attempts on an offline GPU host
+                                       auto_switch_to_flash=auto_switch_to_flash)
         self._mgr = policy.lm.init_continuous_batching(generation_config=gen,
                                                        continuous_batching_config=cbc)
         self._mgr.warmup()

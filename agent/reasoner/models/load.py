@@ -129,6 +129,10 @@ def _pixels(ckpt: Path, rgb: np.ndarray, dtype, device) -> torch.Tensor:
 
 def _quantize(lm, quantize: str):
     """int8 dynamic quantisation of the decoder's Linear layers (CPU); the head stays float."""
+    if quantize == "bnb8":
+        import logging
+        logging.getLogger("ecot.reasoner").warning(
+            "bitsandbytes 8-bit applies to OpenVLA-layout checkpoints; the twin runs unquantised")
     if quantize != "int8":
         return lm
     from torch import nn
