@@ -50,13 +50,17 @@ def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
     return np.where(mask, scaled, action).astype(np.float32)
 
 
-def load_steps(root: str | Path, max_episodes: int | None = None) -> tuple[list[list[Step]], dict]:
-    """Every complete episode's steps (images kept as JPEG bytes) and dataset_statistics.json."""
+def load_steps(root: str | Path, max_episodes: int | None = None,
+               indices: list[int] | None = None) -> tuple[list[list[Step]], dict]:
+    """Every complete episode's steps (images kept as JPEG bytes) and dataset_statistics.json;
+    `indices`: only those episodes (negative: from the end)."""
     import pyarrow.parquet as pq
     root = Path(root)
     stats = json.loads((root / "dataset_statistics.json").read_text())
     act_stats = next(iter(stats.values()))["action"]
-    paths = sorted(root.glob("data/chunk-*/episode_*.parquet"))[:max_episodes]
+    paths = sorted(root.glob("data/chunk-*/episode_*.parquet"))
+    paths = [paths[i] for i in indices if -len(paths) <= i < len(paths)] if indices else \
+        paths[:max_episodes]
     if not paths:
         raise FileNotFoundError(f"{root}: no episodes under data/chunk-*/ (record some with "
                                 "`ecot-agent twin record --out DIR`)")

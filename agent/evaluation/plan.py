@@ -1,0 +1,123 @@
+"""Suites x modes -> jobs: one `run_agent` per (mode, task), with ports, robot name and run
+directory of its own, and the evaluation's safety settings written into its config."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+MAIN_SUITES: tuple[str, ...] = ("twin-spatial", "twin-object", "twin-goal", "twin-long")
+OOD_SUITE = "twin-ood"
+# The paper's Table 1 rows, in its order, plus fast-exact (beyond the paper).
+TABLE1_MODES: tuple[str, ...] = ("ecot", "ecot-5step", "ecot-async", "ecot-quant", "fast",
+                                 "fast-async", "fast-exact")
+# Startup of one job (workers healthy, model loaded) and the reset between episodes, seconds:
+# measured on 2 busy cores with the twin checkpoint; used for the estimate only.
+STARTUP_S, BETWEEN_S = 25.0, 3.0
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    checkpoint: str = "twin"        # policy.model: a checkpoint directory, `twin` or `tiny`
+    engine: str = "transformers"
+    episodes: int = 3               # per suite, spread over its tasks (episode i: task i mod n)
+    max_duration_s: float = 60.0    # per episode
+    seed: int = 0                   # seed of a task's first episode (training seeds start at 1000)
+    # The safety ladder for the evaluation: plain ECoT on a CPU takes longer per step than the
+    # default 0.5 s action TTL; every mode gets the same values, and the report prints them.
+    action_ttl_s: float = 1.5       # policy.action_ttl_s and safety.max_action_ttl_s
+    stop_after_s: float = 1.9       # safety.stop_after_s (franka-node's own stop is 2 s)
+    rate_hz: float = 5.0
+    logger: bool = True             # record MCAP like a real run
+    base_config: str = str(ROOT / "configs" / "sim.yaml")
+
+
+@dataclass(frozen=True)
+class Job:
+    mode: str
+    suite: str
+    task: str
+    episodes: int
+    seed: int
+    group: str = "table1"           # table1 | ablation | ood
+    label: str = ""                 # the ablation row
+
+    @property
+    def name(self) -> str:
+        return f"{self.group}-{self.mode}-{self.task.replace('/', '-')}"
+
+
+def list_tasks(timeout_s: float = 120.0) -> dict[str, dict[str, str]]:
+    """{suite: {task: instruction}} from the twin's registry (`ecot-agent twin tasks --json`),
+    asked in a subprocess: the agent does not import sim_twin."""
+    out = subprocess.run([sys.executable, "-m", "agent.cli", "twin", "tasks", "--json"],
+                         capture_output=True, text=True, timeout=timeout_s, cwd=ROOT, check=True)
+    return json.loads(out.stdout)
+
+
+def spread(tasks: list[str], episodes: int) -> list[tuple[str, int]]:
+    """Episode i of a suite runs task i mod n: (task, count) for the tasks that get any."""
+    counts = [(episodes // len(tasks)) + (1 if i < episodes % len(tasks) else 0)
+              for i in range(len(tasks))]
+    return [(t, c) for t, c in zip(tasks, counts) if c > 0]
+
+
+def make_jobs(registry: dict, suites: list[str], modes: list[str], s: EvalSettings,
+              group: str = "table1", labels: dict[str, str] | None = None) -> list[Job]:
+    jobs = []
+    for mode in modes:
+        for suite in suites:
+            if suite not in registry:
+                raise ValueError(f"unknown suite {suite!r}; choose from {sorted(registry)}")
+            tasks = sorted(registry[suite])
+            random.Random(f"{suite}/{s.seed}").shuffle(tasks)  # few episodes: not always the same tasks
+            for task, count in spread(tasks, s.episodes):
+                jobs.append(Job(mode, suite, task, count, s.seed, group,
+                                (labels or {}).get(mode, "")))
+    return jobs
+
+
+def estimate_s(jobs: list[Job], s: EvalSettings, parallel: int) -> tuple[float, float]:
+    """(typical, worst) wall seconds: startup per job + episodes (typical: half the limit)."""
+    typical = sum(STARTUP_S + j.episodes * (0.5 * s.max_duration_s + BETWEEN_S) for j in jobs)
+    worst = sum(STARTUP_S + j.episodes * (s.max_duration_s + BETWEEN_S) for j in jobs)
+    return typical / parallel, worst / parallel
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
+    """The job's run config: the base config with its own ports, robot name and run directory."""
+    cfg = yaml.safe_load(Path(s.base_config).read_text())
+    model = s.checkpoint if s.checkpoint in ("twin", "tiny") else str(Path(s.checkpoint).resolve())
+    cfg["robot"] = f"ev{os.getpid()}x{free_port()}"
+    cfg["bus"]["anchor"] = f"tcp/127.0.0.1:{free_port()}"
+    cfg["arm"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
+    cfg["twin"].update(task=job.task, seed=job.seed)
+    cfg["policy"] = dict(cfg.get("policy", {}), kind="reasoner", mode=job.mode, model=model,
+                         engine=s.engine, rate_hz=s.rate_hz, action_ttl_s=s.action_ttl_s)
+    cfg.setdefault("safety", {}).update(max_action_ttl_s=s.action_ttl_s,
+                                        stop_after_s=s.stop_after_s)
+    cfg.setdefault("executor", {})["arm_on_start"] = True
+    cfg["logger"] = dict(cfg.get("logger", {}), dir=str(job_dir / "runs"), enabled=s.logger)
+    cfg["episodes"] = dict(cfg.get("episodes", {}), count=job.episodes,
+                           max_duration_s=s.max_duration_s)
+    job_dir.mkdir(parents=True, exist_ok=True)
+    path = job_dir / "config.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    from agent.config import load_config
+    load_config(path)  # an invalid combination fails here, before any process starts
+    return path
