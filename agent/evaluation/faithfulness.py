@@ -47,7 +47,7 @@ def measure(reasoner, windows) -> dict:
             for i, res in enumerate(sched.engine.generate(reqs)):
                 forced = policy.actions.decode(action_of(policy, list(res.ids)))
                 af[i].append(float(np.abs(forced - final).sum()))
-    return {"af": af, "tags": ["(none)"] + order}
+    return {"af": af, "tags": ["nothing"] + order}
 
 
 def action_faithfulness(checkpoint: str, modes: list[str], windows, engine: str = "transformers",

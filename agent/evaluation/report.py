@@ -83,7 +83,7 @@ def af_md(af: dict) -> str:
     if not af:
         return ""
     tags = next(iter(af.values()))["tags"]
-    rows = ["| mode | n | " + " | ".join(f"AF{i} ({t.rstrip(':').lower()})" for i, t in
+    rows = ["| mode | n | " + " | ".join(f"AF{i} (after {t.rstrip(':').lower()})" for i, t in
                                           enumerate(tags)) + " |", "|" + "---|" * (len(tags) + 2)]
     for mode, v in af.items():
         rows.append(f"| {mode} | {v['n']} | " + " | ".join(

@@ -1,0 +1,125 @@
+"""The evaluation: plan, aggregation and report units, the ablation scheduler on the tiny
+checkpoint, and one real closed-loop episode through the full agent (tiny random checkpoint: it
+fails the task; the plumbing is what is tested)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_spread_runs_task_i_mod_n():
+    from agent.evaluation.plan import spread
+    assert spread(["a", "b", "c"], 7) == [("a", 3), ("b", 2), ("c", 2)]
+    assert spread(["a", "b", "c"], 2) == [("a", 1), ("b", 1)]
+
+
+def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
+    from agent.config import load_config
+    from agent.evaluation.plan import EvalSettings, Job, write_job_config
+    s = EvalSettings(checkpoint="tiny", action_ttl_s=1.2, stop_after_s=1.6)
+    a = load_config(write_job_config(Job("ecot", "twin-object", "twin-object/cube_bowl", 2, 0),
+                                     s, tmp_path / "a"))
+    b = load_config(write_job_config(Job("fast", "twin-object", "twin-object/cube_bowl", 2, 0),
+                                     s, tmp_path / "b"))
+    assert a.safety.max_action_ttl_s == 1.2 and a.safety.stop_after_s == 1.6
+    assert a.policy.action_ttl_s == 1.2 and a.policy.kind == "reasoner" and a.policy.mode == "ecot"
+    assert a.episodes.count == 2 and a.twin.task == "twin-object/cube_bowl"
+    assert a.bus.anchor != b.bus.anchor and a.arm.endpoint != b.arm.endpoint and a.robot != b.robot
+    with pytest.raises(Exception):  # the safety layer's own checks still apply
+        write_job_config(Job("ecot", "s", "twin-object/cube_bowl", 1, 0),
+                         EvalSettings(action_ttl_s=1.5, stop_after_s=2.5), tmp_path / "c")
+
+
+def _result(mode, suite, successes, ms, group="table1"):
+    return {"mode": mode, "suite": suite, "task": f"{suite}/t", "group": group, "label": "",
+            "episodes": [{"success": x} for x in successes],
+            "steps": [{"ms": m} for m in ms], "error": None}
+
+
+def test_summary_and_report(tmp_path):
+    from agent.evaluation.report import summarize, write_report
+    results = [_result("ecot", "twin-object", [True, False], [900, 1100]),
+               _result("ecot", "twin-goal", [True, True], [1000]),
+               _result("ecot", "twin-ood", [False], [1000]),
+               _result("fast", "twin-object", [True], [400, 600])]
+    modes = summarize(results, "table1")
+    assert modes["ecot"]["suites"]["twin-object"]["success_rate"] == 0.5
+    assert modes["ecot"]["success_rate"] == pytest.approx(0.75)  # mean over main suites, no OOD
+    assert modes["ecot"]["ood_success_rate"] == 0.0
+    assert modes["ecot"]["latency_ms"] == {"mean": 1000.0, "std": pytest.approx(70.7, abs=0.1), "n": 4}
+    af = {"ecot": {"mean": [0.5, 0.2, 0.0], "std": [0.1, 0.1, 0.0], "n": 3,
+                   "tags": ["nothing", "TASK:", "PLAN:"]}}
+    summary = {"modes": modes, "ablation": summarize([_result("ecot-5step", "twin-object", [True],
+                                                              [300], "ablation")], "ablation"),
+               "ablation_skipped": {"ecot-every-5-2": "not registered"}, "faithfulness": af}
+    path = write_report(tmp_path, summary, {"ood": True, "ablation_suite": "twin-object"})
+    text = path.read_text()
+    assert "| ecot | 50 | 100 | 75 | 0 | 1000 ± 71 |" in text
+    assert "| 5 | 1 | `ecot-5step` | 100 |" in text and "not run: not registered" in text
+    assert (tmp_path / "table1.png").exists() and (tmp_path / "faithfulness.png").exists()
+    assert json.loads((tmp_path / "summary.json").read_text())["modes"]["fast"]["success_rate"] == 1.0
+
+
+def test_ablation_scheduler_refresh_pattern(tmp_path):
+    pytest.importorskip("torch")
+    from agent.evaluation.ablation import ABLATION_SCHEDULERS
+    from agent.reasoner.runtime import ReasonerSpec, build_reasoner
+    from agent.reasoner.schedulers.base import Observation
+    r = build_reasoner(ReasonerSpec(model="tiny", cache_dir=str(tmp_path), mode="ecot"))
+    try:
+        sched = ABLATION_SCHEDULERS["ecot-every-5-2"](r.engine, r.scheduler.budget)
+        rgb = np.zeros((224, 224, 3), np.uint8)
+        fresh = []
+        for t in range(6):
+            d = sched.step(Observation(rgb, "put the red cube in the bowl", t))
+            fresh.append((d.extra["high_level_fresh"], d.extra["low_level_fresh"]))
+            assert len(d.action_ids) == 7
+        assert fresh == [(True, True), (False, False), (False, True), (False, False),
+                         (False, True), (True, False)]
+        never = ABLATION_SCHEDULERS["ecot-every-inf-inf"](r.engine, r.scheduler.budget)
+        d0 = never.step(Observation(rgb, "x", 0))
+        d1 = never.step(Observation(rgb, "x", 1))
+        assert d1.steps == d0.steps and len(d1.stats) == 1  # only the action was generated
+    finally:
+        r.close()
+
+
+@pytest.mark.timeout(300)
+def test_one_episode_through_the_full_agent(tmp_path):
+    """`python -m agent.evaluation` on the tiny checkpoint: 1 episode, --json, report, AF."""
+    pytest.importorskip("torch")
+    from sim_twin.dataset import DatasetWriter, EpisodeData  # a 1-episode dataset for AF
+    from tests.test_training import _jpeg
+    from agent.reasoner import ecot
+    demos = tmp_path / "demos"
+    w = DatasetWriter(demos, "twin_demos", fps=5, width=64, height=48, tasks=["stack the cubes"])
+    trace = ecot.format_trace([(t, "x") for t in ecot.BRIDGE_ORDER if t != ecot.ACTION])
+    w.write(EpisodeData("twin-goal/stack", "stack the cubes", 0, [_jpeg(np.zeros((48, 64, 3), np.uint8))],
+                        [_jpeg(np.zeros((224, 224, 3), np.uint8))], np.zeros((1, 7), np.float32),
+                        np.zeros((1, 7), np.float32), np.zeros((1, 7), np.float32), [trace],
+                        ["approach"], {}, {}))
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+               ECOT_CACHE_DIR=str(tmp_path / "cache"))
+    out = subprocess.run(
+        [sys.executable, "-m", "agent.evaluation", "--suites", "twin-object", "--modes",
+         "fast-async", "--episodes", "1", "--checkpoint", "tiny", "--max-duration-s", "4",
+         "--af-data", str(demos), "--af-episodes", "1", "--af-window", "1", "--af-modes", "ecot",
+         "--report", str(tmp_path / "report"), "--json"],
+        capture_output=True, text=True, timeout=280, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    m = summary["modes"]["fast-async"]
+    assert m["suites"]["twin-object"]["episodes"] == 1 and m["errors"] == []
+    assert m["success_rate"] is not None and m["latency_ms"]["n"] >= 1
+    assert summary["faithfulness"]["ecot"]["n"] == 1
+    assert (tmp_path / "report" / "REPORT.md").exists()
+    assert "max_action_ttl_s 1.5 s (default 0.5)" in out.stderr
