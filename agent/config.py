@@ -134,6 +134,11 @@ class PolicyConfig:
     device: Literal["cpu", "cuda"] = "cpu"
 
     def __post_init__(self):
+        from .reasoner.schedulers import SCHEDULERS  # the explicit registry; no torch
+        if self.mode not in SCHEDULERS:
+            from .configload import closest
+            raise ConfigError(f"policy.mode: {self.mode!r} is not a reasoning mode"
+                              f"{closest(self.mode, SCHEDULERS)}; modes: {', '.join(SCHEDULERS)}")
         require(0.5 <= self.rate_hz <= 50, "policy.rate_hz", "must be within 0.5..50 Hz")
         require(0.05 <= self.action_ttl_s <= 2.0, "policy.action_ttl_s",
                 "must be within 0.05..2 s; a stale action must never move the arm")
