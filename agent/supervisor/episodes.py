@@ -162,6 +162,7 @@ class EpisodeRunner:
         self.disarm(f"episode {reason}")
         with self._lock:
             success, steps = (self._success if cfg.mode == "sim" else None), self._steps
+            self._episode = ""  # late actions and traces belong to no episode
         _, wall = now_ns()
         self.bus.publish(self.keys.episode, EpisodeEvent(
             episode_id=episode_id, index=index, event="end", task=task, instruction=instruction,
