@@ -111,7 +111,7 @@ def test_one_episode_through_the_full_agent(tmp_path):
                ECOT_CACHE_DIR=str(tmp_path / "cache"))
     out = subprocess.run(
         [sys.executable, "-m", "agent.evaluation", "--suites", "twin-object", "--modes",
-         "fast-async", "--episodes", "1", "--checkpoint", "tiny", "--max-duration-s", "4",
+         "fast-async", "--episodes", "1", "--checkpoint", "tiny", "--max-duration-s", "8",
          "--af-data", str(demos), "--af-episodes", "1", "--af-window", "1", "--af-modes", "ecot",
          "--report", str(tmp_path / "report"), "--json"],
         capture_output=True, text=True, timeout=280, cwd=ROOT, env=env)

@@ -11,7 +11,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from .plan import MAIN_SUITES, OOD_SUITE, TABLE1_MODES, EvalSettings
+from .plan import MAIN_SUITES, OOD_SUITE, TABLE1_MODES, EvalSettings, default_checkpoint
 
 AF_MODES = ("ecot", "fast", "fast-async")
 
@@ -22,8 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", default=",".join(TABLE1_MODES), help="comma list of modes")
     p.add_argument("--episodes", type=int, default=EvalSettings.episodes,
                    help="episodes per suite and mode (spread over the suite's tasks)")
-    p.add_argument("--checkpoint", default=EvalSettings.checkpoint,
-                   help="policy.model: a checkpoint directory, `twin` or `tiny`")
+    p.add_argument("--checkpoint", default=default_checkpoint(),
+                   help="policy.model: a checkpoint directory, `twin` or `tiny` (default: the "
+                        "shipped agent/reasoner/checkpoints/twin-v1)")
     p.add_argument("--engine", default=EvalSettings.engine, choices=("transformers", "vllm"))
     p.add_argument("--max-duration-s", type=float, default=EvalSettings.max_duration_s)
     p.add_argument("--action-ttl-s", type=float, default=EvalSettings.action_ttl_s,

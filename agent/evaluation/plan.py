@@ -25,6 +25,14 @@ TABLE1_MODES: tuple[str, ...] = ("ecot", "ecot-5step", "ecot-async", "ecot-quant
 STARTUP_S, BETWEEN_S = 25.0, 3.0
 
 
+SHIPPED = ROOT / "agent" / "reasoner" / "checkpoints" / "twin-v1"
+
+
+def default_checkpoint() -> str:
+    """The shipped twin-v1 checkpoint when it is there, else `twin` (policy.model's resolution)."""
+    return str(SHIPPED) if (SHIPPED / "config.json").is_file() else "twin"
+
+
 @dataclass(frozen=True)
 class EvalSettings:
     checkpoint: str = "twin"        # policy.model: a checkpoint directory, `twin` or `tiny`
