@@ -89,6 +89,8 @@ def run(args) -> int:
     if not resumed:
         log_path.unlink(missing_ok=True)
         (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    else:  # the arguments of every resume are kept (a changed --steps re-times the cosine)
+        _append(log_path, {"step": trainer.step, "resume": asdict(cfg), "time": time.time()})
     print(f"{len(episodes)} episodes ({trainer.n_train_steps} training steps, "
           f"{len(trainer.val)} held out), {trainer.n_params / 1e6:.2f} M parameters, "
           f"loaded in {time.monotonic() - t_load:.0f} s; "
