@@ -116,3 +116,23 @@ def test_port_in_use_is_one_clear_line(tmp_path):
 def test_twin_port_in_use_is_one_clear_line(tmp_path):
     line, port = run_with_port_taken(tmp_path, "arm", "endpoint", 120)
     assert "twin" in line and str(port) in line
+
+
+def test_missing_panda_asset_is_one_clear_line(tmp_path):
+    """A gymnasium_robotics without the Panda model (shadowed on PYTHONPATH) stops the run with
+    one line that names the missing file and the install command."""
+    fake = tmp_path / "shadow" / "gymnasium_robotics"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("")
+    cfg = write_config(tmp_path)
+    env_path = f"{tmp_path / 'shadow'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    import subprocess
+    import sys
+    done = subprocess.run([sys.executable, "-m", "agent.cli", "run", "--config", str(cfg)],
+                          capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=env_path))
+    assert done.returncode != 0
+    assert "Traceback" not in done.stderr
+    lines = [ln for ln in done.stderr.strip().splitlines() if ln.startswith("ecot-agent: error")]
+    assert len(lines) == 1, done.stderr
+    assert "twin" in lines[0] and "chain.xml" in lines[0] and "pip install" in lines[0], lines[0]
