@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "agent.commands.safety_cmd",
     "agent.commands.review_cmd",
     "agent.commands.bench_cmd",
+    "agent.commands.eval_cmd",
     "agent.commands.hardware_cmd",
     "agent.commands.worker_cmd",
 )
