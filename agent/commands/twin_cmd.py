@@ -53,6 +53,12 @@ def add_commands(sub) -> None:
     st.add_argument("--tokenizer", default="auto",
                     help="auto | twin | whitespace | a checkpoint directory")
     st.set_defaults(func=_stats)
+    train = tsub.add_parser("train", help="train the twin ECoT policy on recorded demonstrations "
+                                          "(CPU; progress bar, checkpoints, --resume)")
+    from ..training.cli import add_arguments as add_train_arguments
+    from ..training.cli import run as run_train
+    add_train_arguments(train)
+    train.set_defaults(func=run_train)
 
 
 def _twin_module(name: str):
