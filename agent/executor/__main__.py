@@ -202,13 +202,15 @@ class ExecutorProcess:
         self._action_sub.undeclare()
 
 
-def body(ctx: WorkerContext) -> None:
+def body(ctx: WorkerContext, make_executor=Executor, on_exit=None) -> None:
+    """The worker: connect, wire, loop, shut down. `make_executor` and `on_exit(executor)` let
+    a benchmark run the same process around an instrumented executor."""
     cfg = ctx.cfg
     arm = FrankaArm(_arm_settings(cfg))
     if not _connect(arm, ctx):
         return
+    ex = make_executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
     try:
-        ex = Executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
         proc = ExecutorProcess(ctx, arm, ex)
         proc.wire()
         ctx.ready()
@@ -218,6 +220,8 @@ def body(ctx: WorkerContext) -> None:
             proc.shutdown()
     finally:
         arm.close()
+        if on_exit is not None:
+            on_exit(ex)
 
 
 def main(argv: list[str] | None = None) -> int:

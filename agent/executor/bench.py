@@ -50,28 +50,15 @@ class TimedExecutor(Executor):
 
 
 def _worker_body(ctx) -> None:
-    from safety import Safety
+    from .__main__ import body
 
-    from .__main__ import ExecutorProcess, FrankaArm, _arm_settings, _connect
-    cfg = ctx.cfg
-    arm = FrankaArm(_arm_settings(cfg))
-    if not _connect(arm, ctx):
-        return
-    ex = TimedExecutor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
-    try:
-        proc = ExecutorProcess(ctx, arm, ex)
-        proc.wire()
-        ctx.ready()
-        try:
-            proc.loop()
-        finally:
-            proc.shutdown()
-    finally:
-        arm.close()
+    def save_ticks(ex) -> None:
         out = os.environ.get(TICKS_ENV)
         if out:
             Path(out).write_text(json.dumps({"tick_ns": ex.tick_ns, "offer_ns": ex.offer_ns,
-                                             "rate_hz": cfg.executor.rate_hz}))
+                                             "rate_hz": ctx.cfg.executor.rate_hz}))
+
+    body(ctx, make_executor=TimedExecutor, on_exit=save_ticks)
 
 
 def worker_main(argv=None) -> int:
