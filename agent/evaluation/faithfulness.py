@@ -4,7 +4,7 @@ that A was conditioned on (i = 0..N). Higher = the action depends more on the la
 
 Measured in process on consecutive recorded frames (windows of a few steps, the scheduler reset
 at each window's start, so the Fast ECoT modes carry their cache across the window), with the
-actions in the model's normalised [-1, 1] space (7 dims, as decoded from the bins).
+actions in the model's normalised [-1, 1] space (7 dims, as decoded from the bins). A_i is decoded greedily over the action bins only.
 """
 
 from __future__ import annotations
@@ -28,9 +28,27 @@ def frame_windows(data_dir: str, n_episodes: int, window: int, seed: int = 0):
     return out
 
 
+def forced_action(policy, ids: list[int]) -> list[int]:
+    """7 greedy ids after `ids`, each restricted to the 256 action bins (the decoder in process:
+    a forced ACTION after a middle tag is off the training distribution, and unconstrained
+    decoding may emit text ids there)."""
+    import torch
+    acts = policy.actions
+    device = next(policy.lm.parameters()).device
+    out: list[int] = []
+    with torch.no_grad():
+        res = policy.lm(input_ids=torch.tensor([ids], device=device), use_cache=True)
+        for _ in range(7):
+            nid = int(res.logits[0, -1, acts.first_id:acts.vocab_size].argmax()) + acts.first_id
+            out.append(nid)
+            res = policy.lm(input_ids=torch.tensor([[nid]], device=device),
+                            past_key_values=res.past_key_values, use_cache=True)
+    return out
+
+
 def measure(reasoner, windows) -> dict:
     """{"af": [[AF_0 samples], ..., [AF_N samples]], "tags": [tag after which A_i is forced]}."""
-    from agent.reasoner.schedulers.base import Ctx, Observation, action_of
+    from agent.reasoner.schedulers.base import Ctx, Observation
     sched, policy = reasoner.scheduler, reasoner.policy
     order = [t for t in policy.order if t != ecot.ACTION]
     af: list[list[float]] = [[] for _ in range(len(order) + 1)]
@@ -42,10 +60,9 @@ def measure(reasoner, windows) -> dict:
             final = policy.actions.decode(decision.action_ids)
             steps = [(tag, c) for tag, c in decision.steps if tag != ecot.ACTION]
             ctx = Ctx(sched, obs)
-            reqs = [ctx.request(ctx.ids_upto(steps[:i], ecot.ACTION), ecot.ACTION)
-                    for i in range(len(steps) + 1)]
-            for i, res in enumerate(sched.engine.generate(reqs)):
-                forced = policy.actions.decode(action_of(policy, list(res.ids)))
+            for i in range(len(steps) + 1):
+                forced = policy.actions.decode(forced_action(policy, ctx.ids_upto(steps[:i],
+                                                                                 ecot.ACTION)))
                 af[i].append(float(np.abs(forced - final).sum()))
     return {"af": af, "tags": ["nothing"] + order}
 
