@@ -58,9 +58,7 @@ class ExecutorProcess:
     def __init__(self, ctx: WorkerContext, arm: FrankaArm, executor: Executor):
         self.ctx, self.arm, self.ex = ctx, arm, executor
         self.requests: queue.Queue = queue.Queue()
-        self.wake = threading.Event()  # cuts a tick's wait short (a new action, a lost policy)
-        self._raw_action = None  # (payload, mono ns, wall ns) of the newest action, undecoded
-        self._raw_lock = threading.Lock()
+        self.wake = threading.Event()  # cuts a tick's wait short (a lost policy)
         self.lateness_ns: deque = deque(maxlen=500)  # scheduled ticks: now - deadline
         keys, bus = ctx.keys, ctx.bus
         # Never block the control loop on a slow subscriber (a frozen logger): drop instead.
@@ -70,9 +68,10 @@ class ExecutorProcess:
 
     def wire(self) -> None:
         keys, bus, ex = self.ctx.keys, self.ctx.bus, self.ex
-        # Actions are only stored here (no decoding on Zenoh's thread): the loop decodes the
-        # newest one, so a flood costs a copy per sample, not the loop's time.
-        self._action_sub = bus.session.declare_subscriber(keys.action, self._on_action)
+        # Actions wait in a one-slot ring inside Zenoh (latest wins, no Python callback per
+        # sample): the loop takes the newest each tick, so a flood costs the loop nothing.
+        self._action_sub = bus.session.declare_subscriber(
+            keys.action, zenoh.handlers.RingChannel(1))
         bus.subscribe(keys.episode, EpisodeEvent, self._on_episode)
         bus.subscribe(keys.estop, EStop, lambda m, k: ex.estop(m.reason, m.source))
         session = bus.session
@@ -88,23 +87,19 @@ class ExecutorProcess:
         elif msg.event == "end":
             self.requests.put(("disarm", "episode ended", None))
 
-    def _on_action(self, sample) -> None:
-        raw = (sample.payload.to_bytes(), time.monotonic_ns(), time.time_ns())
-        with self._raw_lock:
-            self._raw_action = raw
-        self.wake.set()
-
     def _take_action(self) -> None:
-        with self._raw_lock:
-            raw, self._raw_action = self._raw_action, None
-        if raw is None:
+        try:
+            sample = self._action_sub.try_recv()
+        except zenoh.ZError:  # the subscriber is closed: shutting down
+            return
+        if sample is None:
             return
         try:
-            msg = decode(raw[0], Action)
+            msg = decode(sample.payload.to_bytes(), Action)
         except MessageError as e:
             self.ctx.bus.count_malformed(self.ctx.keys.action, e)
             return
-        self.ex.offer(msg, raw[1], raw[2])
+        self.ex.offer(msg, time.monotonic_ns(), time.time_ns())
 
     def _on_policy_liveliness(self, sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -159,7 +154,7 @@ class ExecutorProcess:
 
     def loop(self) -> None:
         """Ticks on a fixed schedule (monotonic clock, overruns counted), and off schedule
-        when a new action or a lost policy wakes it."""
+        when a lost policy wakes it."""
         period_ns = int(1e9 / self.ctx.cfg.executor.rate_hz)
         next_ns = last_tick = time.monotonic_ns()
         next_status = next_ns
