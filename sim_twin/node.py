@@ -48,6 +48,21 @@ def open_node_session(endpoint: str) -> zenoh.Session:
         raise NodeError(f"arm.endpoint {endpoint}: cannot listen: {text[:200]}") from None
 
 
+def deferred_reply(query):
+    """(request bytes, reply(body)): a query answered later from another thread; the reply
+    finishes the query."""
+    payload = query.payload.to_bytes() if query.payload is not None else b""
+    key = query.key_expr
+
+    def reply(body: bytes) -> None:
+        try:
+            query.reply(key, body)
+        finally:
+            query.drop()
+
+    return payload, reply
+
+
 class NodeServer:
     """Serves `machine`'s arm on `session` until `close()`."""
 
@@ -106,15 +121,7 @@ class NodeServer:
 
     def _on_query(self, verb):
         def handler(query) -> None:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            key = query.key_expr
-
-            def reply(body: bytes) -> None:
-                try:
-                    query.reply(key, body)
-                finally:
-                    query.drop()
-
+            payload, reply = deferred_reply(query)
             self.machine.post("cmd", verb, payload, reply)
         return handler
 

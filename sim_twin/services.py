@@ -14,6 +14,7 @@ from agent.bus.session import Bus
 from agent.config import CameraConfig
 
 from .camera import camera_info
+from .node import deferred_reply
 from .gripper import EPSILON_M
 from .machine import ArmMachine
 from .objects import BOWL_RADIUS_M, BOWL_WALL_HEIGHT_M, CUBE_HALF_M, PLATE_HALF_HEIGHT_M, spec
@@ -80,14 +81,7 @@ class ResetHandler:
         self.sim, self.machine = sim, machine
 
     def __call__(self, query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        key = query.key_expr
-
-        def reply(body: bytes) -> None:
-            try:
-                query.reply(key, body)
-            finally:
-                query.drop()
+        payload, reply = deferred_reply(query)
 
         try:
             task, seed, episode = parse_reset(payload, self.sim.task.name)
