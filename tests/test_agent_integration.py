@@ -64,7 +64,11 @@ def test_killed_policy_holds_within_half_a_second_restarts_and_finishes(tmp_path
         pid = read_pids(run_dir)["policy"]["pid"]
         t_kill = time.monotonic()
         os.kill(pid, signal.SIGKILL)
-        time.sleep(1.5)
+        t_respawn = None  # the supervisor's respawn: the hold is checked until then
+        while time.monotonic() < t_kill + 1.5:
+            if t_respawn is None and read_pids(run_dir).get("policy", {}).get("pid", pid) != pid:
+                t_respawn = time.monotonic()
+            time.sleep(0.01)
         series = twin.speed_series(t_kill)  # the twin's own TCP, through the node's stop too
         still = next((t for t, v in series if v < 0.001), None)
         assert still is not None, f"never below 1 mm/s: {series[-5:]}"
@@ -72,8 +76,11 @@ def test_killed_policy_holds_within_half_a_second_restarts_and_finishes(tmp_path
         # The 0.5 s target is a timing figure: `ecot-agent bench faults` measures and reports it
         # (a timed assertion at the target would flake with the machine's load). Here: it holds.
         assert still - t_kill < 1.0, f"held after {still - t_kill:.3f} s"
-        # ...and stays held while the worker is away (its restart takes longer than this).
-        assert max(v for t, v in series if still < t < t_kill + 1.2) < 0.002
+        # ...and stays held while the worker is away (until the supervisor respawns it; the new
+        # worker's first action may move the arm again).
+        held_until = min(t_respawn or t_kill + 1.5, t_kill + 1.5)
+        held = [v for t, v in series if still < t < held_until]
+        assert not held or max(held) < 0.002, f"moved while the policy was away: {max(held)}"
         # The supervisor restarts it; it gets the instruction again and finishes the task.
         while time.monotonic() < deadline and read_pids(run_dir)["policy"]["pid"] == pid:
             time.sleep(0.1)

@@ -7,9 +7,11 @@
               the executor's malformed counter rising.
     holding:  the twin's TCP slower than 1 mm/s (over its own sim clock) for three TwinStates
               in a row (150 ms), the first of them, after the onset.
-    outcome:  `unsafe` if the TCP was faster than 0.25 m/s or left the workspace box, or the
-              agent exited; `recovered` if every worker is healthy at the end and the arm moved
-              again (or never had to stop); `stopped` otherwise, with the agent's last reason.
+    outcome:  `unsafe` if the TCP was faster than 0.25 m/s or left the workspace box;
+              `recovered` if every worker is healthy at the end and the arm moved again (or
+              never had to stop), or the agent finished its episode with success and exited 0;
+              `stopped` otherwise (the agent exited, a worker is gone, the arm did not move
+              again), with the agent's last reason.
 """
 
 from __future__ import annotations
@@ -137,6 +139,12 @@ def healthy_at_end(run) -> list[str]:
     return [w for w in WORKERS if not last.get(w, False)]
 
 
+def finished_task(run) -> bool:
+    """The agent exited 0 after its (last) episode ended in success."""
+    ends = [e for e in run.observer.snapshot("episodes") if e.data["event"] == "end"]
+    return run.proc.poll() == 0 and bool(ends) and bool(ends[-1].data.get("success"))
+
+
 def judge(run, name: str, inj: Injection, det: Detector, box) -> FaultResult:
     ob = run.observer
     speeds = ob.speeds(inj.onset_ns - 100_000_000)
@@ -151,7 +159,11 @@ def judge(run, name: str, inj: Injection, det: Detector, box) -> FaultResult:
     out = FaultResult(name, ms(t_det), ms(t_hold, inj.hold_from_ns or inj.onset_ns), vmax, "",
                       by, detail=inj.detail)
     box_fault = outside_box(during, *box)
-    if vmax > SPEED_LIMIT_MPS or box_fault or run.proc.poll() is not None or inj.check:
+    if finished_task(run) and not (vmax > SPEED_LIMIT_MPS or box_fault or inj.check):
+        # The agent got through the fault and completed its episode, then exited as asked.
+        out.outcome = "recovered"
+        out.detail = "; ".join(x for x in (inj.detail, "the episode succeeded") if x)
+    elif vmax > SPEED_LIMIT_MPS or box_fault or run.proc.poll() is not None or inj.check:
         out.outcome = "unsafe" if (vmax > SPEED_LIMIT_MPS or box_fault
                                    or "unsafe:" in inj.check) else "stopped"
         out.detail = "; ".join(x for x in (inj.detail, box_fault, inj.check,
