@@ -159,9 +159,16 @@ class ExecutorConfig:
     # Gripper: open width and grasp force.
     gripper_open_width_m: float = 0.08
     gripper_grasp_force_n: float = 20.0
+    # SCHED_FIFO priority of the control loop's thread (0: the default scheduler). libfranka's
+    # setup asks for a real-time kernel and RT priority for the control process; the loop sleeps
+    # between ticks, so it takes a core only while it ticks. Needs root or RLIMIT_RTPRIO (the
+    # systemd unit's LimitRTPRIO); refused, the executor warns once and runs unprioritised.
+    realtime_priority: int = 20
 
     def __post_init__(self):
         require(5 <= self.rate_hz <= 200, "executor.rate_hz", "must be within 5..200 Hz")
+        require(0 <= self.realtime_priority <= 98, "executor.realtime_priority",
+                "must be within 0..98 (0: off; 99 is left to the kernel's own threads)")
         require(0 < self.max_velocity_mps <= 0.25, "executor.max_velocity_mps",
                 "must be within (0, 0.25] m/s (ISO 10218-1 reduced speed)")
         require(0 < self.max_angular_velocity_radps <= 2.5, "executor.max_angular_velocity_radps",

@@ -40,6 +40,8 @@ policy:
 executor:
   rate_hz: 50.0
   max_velocity_mps: 0.25
+  # The control loop's SCHED_FIFO priority (the unit grants LimitRTPRIO=49); 0 turns it off.
+  realtime_priority: 20
   # Never true on a real arm: a person arms it with `ecot-agent arm`.
   arm_on_start: false
 safety:

@@ -121,12 +121,14 @@ class CameraRenderer:
 
     def capture(self, offscreen: Offscreen, data: mujoco.MjData) -> tuple[Frame, Frame | None]:
         cfg = self.cfg
-        t_mono, t_wall = now_ns()
         t_sim_s = self.sim.copy_into(data)
         started = time.perf_counter()
         mujoco.mj_forward(self.sim.model, data)
         rgb, depth = offscreen.render(data, cfg.depth)
         self.render_ms = (time.perf_counter() - started) * 1e3
+        # Stamped as a camera driver stamps a frame: when the image is on the host (the
+        # render is the twin's exposure and readout; t_device_ms is the physics state's time).
+        t_mono, t_wall = now_ns()
         self.seq += 1
         encoding, payload = encode_color(rgb, cfg)
         common = dict(seq=self.seq, camera=cfg.name, t_capture_mono_ns=t_mono,

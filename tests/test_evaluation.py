@@ -71,7 +71,7 @@ def test_summary_and_report(tmp_path):
 
 def test_ablation_scheduler_refresh_pattern(tmp_path):
     pytest.importorskip("torch")
-    from agent.evaluation.ablation import ABLATION_SCHEDULERS
+    from agent.reasoner.schedulers.periodic import PERIODIC as ABLATION_SCHEDULERS
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
     from agent.reasoner.schedulers.base import Observation
     r = build_reasoner(ReasonerSpec(model="tiny", cache_dir=str(tmp_path), mode="ecot"))

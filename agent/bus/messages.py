@@ -125,6 +125,8 @@ class Frame(Message):
     TYPE: ClassVar[str] = "frame"
     seq: int
     camera: str
+    # When the image came out of the camera onto the host: the RealSense SDK's frame set
+    # arriving, the twin's render done (the device's own exposure and readout are not in it).
     t_capture_mono_ns: int
     t_capture_wall_ns: int
     width: int

@@ -6,6 +6,6 @@ paper's tables for the twin.
 `plan.py` turns suites x modes into jobs (one `run_agent` per mode and task, its own ports);
 `jobs.py` runs them as subprocesses (`job.py`), several at once where cores allow;
 `faithfulness.py` measures action faithfulness AF_i in process on recorded frames;
-`ablation.py` is the high/low-level refresh scheduler of the paper's Table 4;
+`ablation.py` names the rows of the paper's Table 4 (their schedulers are registered modes);
 `report.py` aggregates, writes Markdown + PNG plots and the --json summary.
 """

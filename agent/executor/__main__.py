@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import sys
 import threading
@@ -27,8 +28,10 @@ from .core import Executor
 log = logging.getLogger("ecot.executor")
 
 STATUS_PERIOD_NS = 100_000_000  # 10 Hz
-# A new action wakes the loop for an off-schedule tick (no waiting up to a period), but never
-# sooner than this after the last tick: a flood of actions cannot take the loop over.
+# Between ticks the loop looks at the action ring this often: a new action is applied at once
+# (an off-schedule tick) instead of waiting up to a period for the next one.
+ACTION_POLL_NS = 1_000_000
+# ...but never sooner than this after the last tick: a flood of actions cannot take the loop over.
 MIN_TICK_GAP_NS = 5_000_000
 
 
@@ -39,6 +42,22 @@ def _arm_settings(cfg) -> ArmSettings:
         max_velocity_mps=e.max_velocity_mps, max_angular_velocity_radps=e.max_angular_velocity_radps,
         lead_m=e.lead_m, angular_lead_rad=e.angular_lead_rad, open_width_m=e.gripper_open_width_m,
         grasp_force_n=e.gripper_grasp_force_n, connect_timeout_s=cfg.arm.connect_timeout_s)
+
+
+def set_realtime(priority: int) -> bool:
+    """SCHED_FIFO at `priority` for the calling thread (the loop's), if the OS allows it."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        # pid 0 on Linux is the calling thread: Zenoh's and the callbacks' threads keep theirs.
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as e:
+        log.warning("executor: no real-time priority %d for the control loop (%s); running "
+                    "unprioritised: grant LimitRTPRIO in the unit, or set "
+                    "executor.realtime_priority: 0", priority, e.strerror or e)
+        return False
+    log.info("executor: control loop at SCHED_FIFO priority %d", priority)
+    return True
 
 
 def _connect(arm: FrankaArm, ctx: WorkerContext) -> bool:
@@ -60,6 +79,7 @@ class ExecutorProcess:
         self.requests: queue.Queue = queue.Queue()
         self.wake = threading.Event()  # cuts a tick's wait short (a lost policy)
         self.lateness_ns: deque = deque(maxlen=500)  # scheduled ticks: now - deadline
+        self.lateness_log: list[int] | None = None  # every scheduled tick's, if a list (bench)
         keys, bus = ctx.keys, ctx.bus
         # Never block the control loop on a slow subscriber (a frozen logger): drop instead.
         self.pub_command = bus.publisher(keys.command, drop=True)
@@ -87,19 +107,21 @@ class ExecutorProcess:
         elif msg.event == "end":
             self.requests.put(("disarm", "episode ended", None))
 
-    def _take_action(self) -> None:
+    def _poll_action(self) -> bool:
+        """Takes the newest action from the ring into the executor; True if there was one."""
         try:
             sample = self._action_sub.try_recv()
         except zenoh.ZError:  # the subscriber is closed: shutting down
-            return
+            return False
         if sample is None:
-            return
+            return False
         try:
             msg = decode(sample.payload.to_bytes(), Action)
         except MessageError as e:
             self.ctx.bus.count_malformed(self.ctx.keys.action, e)
-            return
+            return False
         self.ex.offer(msg, time.monotonic_ns(), time.time_ns())
+        return True
 
     def _on_policy_liveliness(self, sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -154,31 +176,45 @@ class ExecutorProcess:
 
     def loop(self) -> None:
         """Ticks on a fixed schedule (monotonic clock, overruns counted), and off schedule
-        when a lost policy wakes it."""
+        when a new action arrives or a lost policy wakes it."""
+        set_realtime(self.ctx.cfg.executor.realtime_priority)
         period_ns = int(1e9 / self.ctx.cfg.executor.rate_hz)
         next_ns = last_tick = time.monotonic_ns()
         next_status = next_ns
         while not self.ctx.stopping.is_set():
-            self.wake.wait(max(0, next_ns - time.monotonic_ns()) / 1e9)
-            self.wake.clear()
+            self._wait(next_ns, last_tick)
             now = time.monotonic_ns()
             if now >= next_ns:
-                self.lateness_ns.append(now - next_ns)
+                late = now - next_ns
+                self.lateness_ns.append(late)
+                if self.lateness_log is not None:
+                    self.lateness_log.append(late)
                 next_ns += period_ns
                 if now >= next_ns:  # a whole period missed
                     self.ex.counters["overruns"] += 1
                     next_ns = now + period_ns
-            elif now - last_tick < MIN_TICK_GAP_NS:
-                continue
             last_tick = now
             answers = self._serve_requests()
-            self._take_action()
+            self._poll_action()
             self._publish(self.ex.tick(now))
             for done, error in answers:
                 done.put(error)
             if now >= next_status:
                 self._publish_status(now)
                 next_status = now + STATUS_PERIOD_NS
+
+    def _wait(self, next_ns: int, last_tick: int) -> None:
+        """Sleeps until the next scheduled tick, a wake (a lost policy), or a new action at
+        least MIN_TICK_GAP_NS after the last tick (taken into the executor)."""
+        while True:
+            now = time.monotonic_ns()
+            if now >= next_ns:
+                return
+            if now - last_tick >= MIN_TICK_GAP_NS and self._poll_action():
+                return
+            if self.wake.wait(min(next_ns - now, ACTION_POLL_NS) / 1e9):
+                self.wake.clear()
+                return
 
     def _publish_status(self, now: int) -> None:
         late = sorted(self.lateness_ns)
@@ -198,15 +234,19 @@ class ExecutorProcess:
 
 
 def body(ctx: WorkerContext, make_executor=Executor, on_exit=None) -> None:
-    """The worker: connect, wire, loop, shut down. `make_executor` and `on_exit(executor)` let
-    a benchmark run the same process around an instrumented executor."""
+    """The worker: connect, wire, loop, shut down. `make_executor` and `on_exit(executor,
+    process)` let a benchmark run the same process around an instrumented executor (with
+    `on_exit` given, every scheduled tick's lateness is kept in `process.lateness_log`)."""
     cfg = ctx.cfg
     arm = FrankaArm(_arm_settings(cfg))
     if not _connect(arm, ctx):
         return
     ex = make_executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
+    proc = None
     try:
         proc = ExecutorProcess(ctx, arm, ex)
+        if on_exit is not None:
+            proc.lateness_log = []
         proc.wire()
         ctx.ready()
         try:
@@ -216,7 +256,7 @@ def body(ctx: WorkerContext, make_executor=Executor, on_exit=None) -> None:
     finally:
         arm.close()
         if on_exit is not None:
-            on_exit(ex)
+            on_exit(ex, proc)
 
 
 def main(argv: list[str] | None = None) -> int:

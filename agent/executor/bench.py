@@ -8,7 +8,9 @@ supervisor, twin, logger and policy, and the real executor worker with its `Exec
 `$ECOT_EXECUTOR_TICKS` at exit). `python -m agent.executor.bench --config FILE` is that
 worker; the supervisor starts it in place of `agent.executor`.
 
-    jitter_ms:   |t_tick[i] - t_tick[i-1] - 1/rate| over every loop tick
+    jitter_ms:   how late each scheduled tick starts after its deadline (the loop's release
+                 jitter, as cyclictest measures it), over every scheduled tick of the run;
+                 the extra ticks a new action triggers between them are not in it
     overhead_ms: (t_sent - t_capture) - (t_ready - t_start) per applied action: the Command's
                  send stamp minus the frame's capture stamp, less the policy's own inference
                  span (Action.t_start..t_ready); components are in `spans_ms`.
@@ -52,10 +54,12 @@ class TimedExecutor(Executor):
 def _worker_body(ctx) -> None:
     from .__main__ import body
 
-    def save_ticks(ex) -> None:
+    def save_ticks(ex, proc) -> None:
         out = os.environ.get(TICKS_ENV)
         if out:
+            late = proc.lateness_log if proc is not None else []
             Path(out).write_text(json.dumps({"tick_ns": ex.tick_ns, "offer_ns": ex.offer_ns,
+                                             "lateness_ns": late or [],
                                              "rate_hz": ctx.cfg.executor.rate_hz}))
 
     body(ctx, make_executor=TimedExecutor, on_exit=save_ticks)
@@ -83,8 +87,7 @@ def _pct(values, q) -> float:
 
 def summarize(ticks: dict, actions: dict, commands: list) -> dict:
     t = np.asarray(ticks["tick_ns"], dtype=np.int64)
-    period_ns = 1e9 / ticks["rate_hz"]
-    jitter = np.abs(np.diff(t) - period_ns) / 1e6
+    jitter = np.asarray(ticks["lateness_ns"], dtype=np.float64) / 1e6
     over, spans = [], {"capture_to_start": [], "model": [], "ready_to_received": [],
                        "received_to_sent": []}
     seen = set()
@@ -106,7 +109,8 @@ def summarize(ticks: dict, actions: dict, commands: list) -> dict:
                           "max": round(float(jitter.max()), 3) if len(jitter) else float("nan")},
             "overhead_ms": {"p50": _pct(over, 50), "p99": _pct(over, 99)},
             "spans_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)} for k, v in spans.items()},
-            "ticks": int(len(t)), "actions_applied": len(over)}
+            "ticks": int(len(t)), "scheduled_ticks": int(len(jitter)),
+            "actions_applied": len(over)}
 
 
 def _run_agent(cfg, config_path: Path, run_dir: Path, ticks_path: Path, duration_s: float):

@@ -177,7 +177,7 @@ class Executor:
 
     def _command(self, now, d, action: Action | None, measured: Pose | None) -> Command:
         self._cmd_seq += 1
-        _, wall = now_ns()
+        sent, wall = now_ns()  # the goal went to the arm just before: the real send time
         clamps = tuple({"check": c.check, "reason": c.reason, "requested": list(c.requested),
                         "sent": list(c.sent)} for c in d.clamps)
         return Command(
@@ -189,7 +189,7 @@ class Executor:
             gripper_open=bool(d.gripper_open), clamps=clamps,
             action_age_ms=float(d.action_age_s) * 1e3 if action is not None else 0.0,
             t_capture_mono_ns=action.t_capture_mono_ns if action is not None else 0,
-            t_sent_mono_ns=now, t_sent_wall_ns=wall)
+            t_sent_mono_ns=sent, t_sent_wall_ns=wall)
 
     def _event(self, now, e) -> SafetyEvent:
         _, wall = now_ns()

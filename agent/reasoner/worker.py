@@ -21,6 +21,10 @@ from .frames import Latest, to_rgb224
 
 log = logging.getLogger("ecot.reasoner.worker")
 
+# A frame received longer ago than this has waited for the worker (through an inference or the
+# rate wait): the worker takes the next one instead.
+FRESH_FRAME_NS = 5_000_000
+
 
 class PolicyLoop:
     """Inference thread: rate-limited, newest frame only, never blocks the bus callbacks."""
@@ -29,6 +33,7 @@ class PolicyLoop:
         self.ctx, self.reasoner = ctx, reasoner
         self.frames, self.instruction = Latest(), Latest()
         self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
+        self.frame_wait_s = 1.5 / ctx.cfg.camera.fps
         self.ttl_s = ctx.cfg.policy.action_ttl_s
         self.mode = ctx.cfg.policy.mode
         self.action_seq = self.trace_seq = 0
@@ -38,7 +43,7 @@ class PolicyLoop:
 
     def on_frame(self, msg: Frame, key: str) -> None:
         if msg.encoding in ("jpeg", "rgb8"):
-            self.frames.put(msg)
+            self.frames.put((msg, time.monotonic_ns()))
 
     def on_instruction(self, msg: Instruction, key: str) -> None:
         self.instruction.put(msg)
@@ -49,24 +54,35 @@ class PolicyLoop:
     def join(self, timeout_s: float) -> None:
         self._thread.join(timeout_s)
 
+    def _fresh_frame(self, seen: int):
+        """The frame to act on, and its version: the newest, unless it arrived more than
+        FRESH_FRAME_NS ago (it waited through the last inference or the rate wait); then the
+        next one, if it comes within a camera period and a half. An action computed on a
+        newer image is a more current action, for at most one camera period of idle time."""
+        (frame, t_recv), version = self.frames.take(seen, 0) or self.frames.take(0, 0)
+        if time.monotonic_ns() - t_recv > FRESH_FRAME_NS:
+            got = self.frames.take(version, self.frame_wait_s)
+            if got is not None:
+                (frame, _), version = got
+        return frame, version
+
     def _run(self) -> None:
         seen, next_ns = 0, 0
         while not self.ctx.stopping.is_set():
-            got = self.frames.take(seen, 0.1)
-            if got is None:
+            if self.frames.take(seen, 0.1) is None:
                 continue
-            frame, seen = got
             wait_s = (next_ns - time.monotonic_ns()) / 1e9
             if wait_s > 0 and self.ctx.stopping.wait(wait_s):
                 break
-            frame = self.frames.peek()  # the newest, after the rate wait
+            frame, seen = self._fresh_frame(seen)
             instr = self._instruction()
             if instr is None:
                 continue
             if (time.monotonic_ns() - frame.t_capture_mono_ns) / 1e9 > self.ttl_s:
                 self.stale_drops += 1
                 continue
-            next_ns = time.monotonic_ns() + self.period_ns
+            # A fixed schedule: a step that waited for its frame does not push the next one back.
+            next_ns = max(next_ns + self.period_ns, time.monotonic_ns())
             try:
                 self._infer(frame, instr)
             except Exception:  # a bad frame or an engine error: count, log, keep serving

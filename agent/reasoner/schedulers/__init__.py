@@ -1,6 +1,7 @@
 """The modes, by name: an explicit registry (each entry gets a smoke test).
 
     ecot  ecot-5step  ecot-async  ecot-quant  fast  fast-async  fast-exact
+    ecot-every-5-2  ecot-every-5-3  ecot-every-5-5  ecot-every-inf-inf  (Table 4's ablation)
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ from __future__ import annotations
 from .base import Decision, Observation, Scheduler
 from .exact import FastExact
 from .fast import Fast, FastAsync
+from .periodic import PERIODIC
 from .sequential import Ecot, EcotAsync, EcotEveryK, EcotQuant
 
 SCHEDULERS: dict[str, type[Scheduler]] = {
@@ -18,6 +20,7 @@ SCHEDULERS: dict[str, type[Scheduler]] = {
     "fast": Fast,
     "fast-async": FastAsync,
     "fast-exact": FastExact,
+    **PERIODIC,
 }
 
 
