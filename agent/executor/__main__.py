@@ -31,7 +31,8 @@ STATUS_PERIOD_NS = 100_000_000  # 10 Hz
 # Between ticks the loop looks at the action ring this often: a new action is applied at once
 # (an off-schedule tick) instead of waiting up to a period for the next one.
 ACTION_POLL_NS = 1_000_000
-# ...but never sooner than this after the last tick: a flood of actions cannot take the loop over.
+# ...at most once between two scheduled ticks, and never sooner than this after the last tick:
+# a flood of actions cannot take the loop over (it ticks at twice its rate at most).
 MIN_TICK_GAP_NS = 5_000_000
 
 
@@ -181,10 +182,13 @@ class ExecutorProcess:
         period_ns = int(1e9 / self.ctx.cfg.executor.rate_hz)
         next_ns = last_tick = time.monotonic_ns()
         next_status = next_ns
+        extra_allowed = True  # one off-schedule tick between two scheduled ones
         while not self.ctx.stopping.is_set():
-            self._wait(next_ns, last_tick)
+            if self._wait(next_ns, last_tick if extra_allowed else None):
+                extra_allowed = False
             now = time.monotonic_ns()
             if now >= next_ns:
+                extra_allowed = True
                 late = now - next_ns
                 self.lateness_ns.append(late)
                 if self.lateness_log is not None:
@@ -203,18 +207,20 @@ class ExecutorProcess:
                 self._publish_status(now)
                 next_status = now + STATUS_PERIOD_NS
 
-    def _wait(self, next_ns: int, last_tick: int) -> None:
-        """Sleeps until the next scheduled tick, a wake (a lost policy), or a new action at
-        least MIN_TICK_GAP_NS after the last tick (taken into the executor)."""
+    def _wait(self, next_ns: int, last_tick: int | None) -> bool:
+        """Sleeps until the next scheduled tick, a wake (a lost policy), or, unless
+        `last_tick` is None, a new action at least MIN_TICK_GAP_NS after it (taken into the
+        executor: True)."""
         while True:
             now = time.monotonic_ns()
             if now >= next_ns:
-                return
-            if now - last_tick >= MIN_TICK_GAP_NS and self._poll_action():
-                return
+                return False
+            if last_tick is not None and now - last_tick >= MIN_TICK_GAP_NS \
+                    and self._poll_action():
+                return True
             if self.wake.wait(min(next_ns - now, ACTION_POLL_NS) / 1e9):
                 self.wake.clear()
-                return
+                return False
 
     def _publish_status(self, now: int) -> None:
         late = sorted(self.lateness_ns)
