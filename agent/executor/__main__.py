@@ -46,7 +46,9 @@ def _arm_settings(cfg) -> ArmSettings:
 
 
 def set_realtime(priority: int) -> bool:
-    """SCHED_FIFO at `priority` for the calling thread (the loop's), if the OS allows it."""
+    """SCHED_FIFO at `priority` for the calling thread (the loop's), if the OS allows it.
+    The loop's thread alone: Zenoh's receiving threads at RT priority would, under a flood of
+    messages, take the cores from every other worker (tried: the policy's lease expired)."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return False
     try:
