@@ -155,6 +155,23 @@ def test_old_and_other_episode_actions_are_dropped(ex):
     assert ex.counters["old_seq"] == 1 and ex.counters["other_episode"] == 1
 
 
+def test_dropped_actions_are_told_at_most_once_a_second(ex):
+    ex.set_episode("e1")
+    offer(ex, act(5, 0), 0)
+    offer(ex, act(3, 0), 0)
+    offer(ex, act(4, 0), 0)
+    offer(ex, act(9, 0, episode="old"), 0)
+    told = [e for e in tick(ex, 10 * MS).events if e.kind == "dropped"]
+    assert len(told) == 1
+    assert "3 actions not applied" in told[0].detail and "old_seq 2" in told[0].detail
+    assert "other_episode 1" in told[0].detail and "action test/9" in told[0].detail
+    offer(ex, act(2, 0), 0)
+    assert not [e for e in tick(ex, 500 * MS).events if e.kind == "dropped"]  # within the second
+    told = [e for e in tick(ex, 1100 * MS).events if e.kind == "dropped"]
+    assert len(told) == 1 and told[0].detail.startswith("1 actions not applied (old_seq 1)")
+    assert not [e for e in tick(ex, 2500 * MS).events if e.kind == "dropped"]  # nothing new
+
+
 def test_nan_is_rejected(ex):
     armed(ex)
     offer(ex, act(1, 10 * MS, delta=(np.nan, 0, 0, 0, 0, 0, 1)), 10 * MS)

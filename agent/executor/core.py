@@ -27,6 +27,10 @@ MAX_SEQ_JUMP = 100_000
 # Across hosts the monotonic clocks are unrelated: an action whose monotonic age is outside
 # this window is aged by the wall clocks instead.
 SAME_HOST_AGE_NS = 10_000_000_000
+# Dropped actions (old, out-of-order, other-episode or far-jumping sequence numbers) are told
+# on the safety event key at most this often, with the counts since the last telling.
+DROP_EVENT_PERIOD_NS = 1_000_000_000
+_DROP_REASONS = ("old_seq", "other_episode", "seq_jumps")
 
 
 @dataclass
@@ -51,28 +55,47 @@ class Executor:
         self.braked = False  # armed, session stopped by our brake; a fresh action resumes it
         self.counters = {"ticks": 0, "overruns": 0, "old_seq": 0, "other_episode": 0,
                          "seq_jumps": 0, "engage_failures": 0}
+        self._drops_told = dict.fromkeys(_DROP_REASONS, 0)
+        self._last_drop = ""  # the last dropped action, for the event
+        self._drop_told_ns = -DROP_EVENT_PERIOD_NS
 
     # -- inputs (any thread) -----------------------------------------------------------------
 
     def offer(self, action: Action, now_mono: int, now_wall: int) -> None:
         """A new action from the bus; old or out-of-order sequence numbers are dropped."""
         with self._lock:
-            if self.episode_id and action.episode_id != self.episode_id:
-                self.counters["other_episode"] += 1
-                return
             last = self._last_seq.get(action.source)
+            if self.episode_id and action.episode_id != self.episode_id:
+                return self._drop("other_episode", action)
             if last is not None and action.seq <= last:
-                self.counters["old_seq"] += 1
-                return
+                return self._drop("old_seq", action)
             if last is not None and action.seq - last > MAX_SEQ_JUMP:
-                self.counters["seq_jumps"] += 1
-                return
+                return self._drop("seq_jumps", action)
             self._last_seq[action.source] = action.seq
             self._newest = action
             age = now_mono - action.t_capture_mono_ns
             if not 0 <= age <= SAME_HOST_AGE_NS:
                 age = max(0, now_wall - action.t_capture_wall_ns)
             self._stamp_ns = now_mono - age
+
+    def _drop(self, reason: str, action: Action) -> None:
+        self.counters[reason] += 1
+        self._last_drop = f"{action.source}/{action.seq}"
+
+    def _drop_event(self, now: int) -> _Ev | None:
+        """The drops since the last telling, at most once per DROP_EVENT_PERIOD_NS."""
+        if now - self._drop_told_ns < DROP_EVENT_PERIOD_NS:
+            return None
+        with self._lock:
+            new = {r: self.counters[r] - self._drops_told[r] for r in _DROP_REASONS}
+            if not any(new.values()):
+                return None
+            self._drops_told = {r: self.counters[r] for r in _DROP_REASONS}
+            last = self._last_drop
+        self._drop_told_ns = now
+        counts = ", ".join(f"{r} {n}" for r, n in new.items() if n)
+        return _Ev("dropped", f"{sum(new.values())} actions not applied ({counts}); last: "
+                              f"action {last}")
 
     def policy_lost(self) -> None:
         """The policy's liveliness token went away: brake now, not at the TTL."""
@@ -135,6 +158,9 @@ class Executor:
         d = self.safety.tick(now, measured, summary, action)
         self.state, self.reason = d.state_name, d.reason
         out.events += [self._event(now, e) for e in d.events]
+        dropped = self._drop_event(now)
+        if dropped is not None:
+            out.events.append(self._event(now, dropped))
         if d.kind == "stop":
             if self.arm.engaged or self.braked:
                 self.arm.disengage()

@@ -170,7 +170,7 @@ def out_of_order(ctx: FaultContext):
     dup = len(applied) - len(set(applied))
     check = f"unsafe: {dup} replayed actions were applied again" if dup else ""
     return Injection(t, end, False, f"{rep.sent} replays of old sequence numbers", check), \
-        Detector()  # the executor drops old sequence numbers silently (a counter only)
+        Detector(events=("dropped",), event_text="old_seq")
 
 
 def seq_jump(ctx: FaultContext):
@@ -187,7 +187,7 @@ def seq_jump(ctx: FaultContext):
     time.sleep(4.0)
     # The arm must move again: the real policy's next actions have lower sequence numbers.
     return Injection(t, t, True, "one action with seq 2^40 in the expert's name"), \
-        Detector(events=("stale", "rejected", "ignored"), event_text=str(1 << 40))
+        Detector(events=("stale", "rejected", "ignored", "dropped"), event_text=str(1 << 40))
 
 
 def malformed(ctx: FaultContext):
