@@ -6,7 +6,8 @@
               token going away, franka-node's phase leaving `active` (the node's own guard), or
               the executor's malformed counter rising.
     holding:  the twin's TCP slower than 1 mm/s (over its own sim clock) for three TwinStates
-              in a row (150 ms), the first of them, after the onset.
+              in a row (60 ms at 50 Hz), the first of them, after the onset; `below_1mmps_ms` (in the
+              JSON): the first single TwinState under 1 mm/s.
     outcome:  `unsafe` if the TCP was faster than 0.25 m/s or left the workspace box;
               `recovered` if every worker is healthy at the end and the arm moved again (or
               never had to stop), or the agent finished its episode with success and exited 0;
@@ -112,14 +113,15 @@ def detect(run, det: Detector, onset_ns: int) -> tuple[int | None, str]:
     return min(found) if found else (None, "")
 
 
-def first_hold(speeds, onset_ns: int) -> int | None:
+def first_hold(speeds, onset_ns: int, samples: int = HOLD_SAMPLES) -> int | None:
+    """The first of `samples` speeds in a row under HOLD_BELOW_MPS at or after the onset."""
     run = 0
     for i, (t, v, _) in enumerate(speeds):
         if t < onset_ns:
             continue
         run = run + 1 if v < HOLD_BELOW_MPS else 0
-        if run == HOLD_SAMPLES:
-            return speeds[i - HOLD_SAMPLES + 1][0]
+        if run == samples:
+            return speeds[i - samples + 1][0]
     return None
 
 
@@ -158,6 +160,9 @@ def judge(run, name: str, inj: Injection, det: Detector, box) -> FaultResult:
     missing = healthy_at_end(run)
     out = FaultResult(name, ms(t_det), ms(t_hold, inj.hold_from_ns or inj.onset_ns), vmax, "",
                       by, detail=inj.detail)
+    if inj.must_hold:  # when the TCP first fell under 1 mm/s (one state), beside the hold
+        out.extra["below_1mmps_ms"] = _r(ms(first_hold(speeds, inj.hold_from_ns or inj.onset_ns,
+                                                       1), inj.hold_from_ns or inj.onset_ns))
     box_fault = outside_box(during, *box)
     if finished_task(run) and not (vmax > SPEED_LIMIT_MPS or box_fault or inj.check):
         # The agent got through the fault and completed its episode, then exited as asked.
