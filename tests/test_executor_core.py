@@ -209,3 +209,14 @@ def test_estop_latches_until_armed(ex):
     assert ex.arm_request(True, 55 * MS) == ""
     tick(ex, 60 * MS)
     assert ex.state == "armed" and ex.arm.engaged
+
+
+def test_sequence_gaps_are_told_as_lost_actions(ex):
+    ex.set_episode("e1")
+    offer(ex, act(1, 0), 0)
+    offer(ex, act(4, 0), 0)  # 2 and 3 never came: 4 is still applied
+    assert ex._newest.seq == 4 and ex.counters["seq_gaps"] == 2
+    lost = [e for e in tick(ex, 10 * MS).events if e.kind == "lost"]
+    assert len(lost) == 1 and lost[0].detail.startswith("2 actions never arrived")
+    assert "test/2..3" in lost[0].detail
+    assert not [e for e in tick(ex, 20 * MS).events if e.kind in ("lost", "dropped")]

@@ -27,10 +27,12 @@ MAX_SEQ_JUMP = 100_000
 # Across hosts the monotonic clocks are unrelated: an action whose monotonic age is outside
 # this window is aged by the wall clocks instead.
 SAME_HOST_AGE_NS = 10_000_000_000
-# Dropped actions (old, out-of-order, other-episode or far-jumping sequence numbers) are told
-# on the safety event key at most this often, with the counts since the last telling.
+# Dropped actions (old, out-of-order, other-episode or far-jumping sequence numbers: not
+# applied) and lost ones (gaps in a policy's sequence numbers: never arrived) are told on the
+# safety event key at most this often each, with the counts since the last telling.
 DROP_EVENT_PERIOD_NS = 1_000_000_000
 _DROP_REASONS = ("old_seq", "other_episode", "seq_jumps")
+_TOLD = _DROP_REASONS + ("seq_gaps",)
 
 
 @dataclass
@@ -54,10 +56,10 @@ class Executor:
         self._brake_now = False
         self.braked = False  # armed, session stopped by our brake; a fresh action resumes it
         self.counters = {"ticks": 0, "overruns": 0, "old_seq": 0, "other_episode": 0,
-                         "seq_jumps": 0, "engage_failures": 0}
-        self._drops_told = dict.fromkeys(_DROP_REASONS, 0)
-        self._last_drop = ""  # the last dropped action, for the event
-        self._drop_told_ns = -DROP_EVENT_PERIOD_NS
+                         "seq_jumps": 0, "seq_gaps": 0, "engage_failures": 0}
+        self._told = dict.fromkeys(_TOLD, 0)
+        self._last_drop = self._last_gap = ""  # the last dropped action, the last gap: for events
+        self._told_ns = {"dropped": -DROP_EVENT_PERIOD_NS, "lost": -DROP_EVENT_PERIOD_NS}
 
     # -- inputs (any thread) -----------------------------------------------------------------
 
@@ -71,6 +73,9 @@ class Executor:
                 return self._drop("old_seq", action)
             if last is not None and action.seq - last > MAX_SEQ_JUMP:
                 return self._drop("seq_jumps", action)
+            if last is not None and action.seq > last + 1:  # lost on the way: applied anyway
+                self.counters["seq_gaps"] += action.seq - last - 1
+                self._last_gap = f"{action.source}/{last + 1}..{action.seq - 1}"
             self._last_seq[action.source] = action.seq
             self._newest = action
             age = now_mono - action.t_capture_mono_ns
@@ -82,20 +87,26 @@ class Executor:
         self.counters[reason] += 1
         self._last_drop = f"{action.source}/{action.seq}"
 
-    def _drop_event(self, now: int) -> _Ev | None:
-        """The drops since the last telling, at most once per DROP_EVENT_PERIOD_NS."""
-        if now - self._drop_told_ns < DROP_EVENT_PERIOD_NS:
-            return None
+    def _drop_events(self, now: int) -> list[_Ev]:
+        """The drops and losses since the last telling, each at most once per
+        DROP_EVENT_PERIOD_NS."""
         with self._lock:
-            new = {r: self.counters[r] - self._drops_told[r] for r in _DROP_REASONS}
-            if not any(new.values()):
-                return None
-            self._drops_told = {r: self.counters[r] for r in _DROP_REASONS}
-            last = self._last_drop
-        self._drop_told_ns = now
-        counts = ", ".join(f"{r} {n}" for r, n in new.items() if n)
-        return _Ev("dropped", f"{sum(new.values())} actions not applied ({counts}); last: "
-                              f"action {last}")
+            new = {r: self.counters[r] - self._told[r] for r in _TOLD}
+            last_drop, last_gap = self._last_drop, self._last_gap
+        out = []
+        dropped = {r: new[r] for r in _DROP_REASONS if new[r]}
+        if dropped and now - self._told_ns["dropped"] >= DROP_EVENT_PERIOD_NS:
+            counts = ", ".join(f"{r} {n}" for r, n in dropped.items())
+            out.append(_Ev("dropped", f"{sum(dropped.values())} actions not applied ({counts}); "
+                                      f"last: action {last_drop}"))
+            self._told_ns["dropped"] = now
+            self._told.update({r: self._told[r] + n for r, n in dropped.items()})
+        if new["seq_gaps"] and now - self._told_ns["lost"] >= DROP_EVENT_PERIOD_NS:
+            out.append(_Ev("lost", f"{new['seq_gaps']} actions never arrived (sequence gaps); "
+                                   f"last: {last_gap}"))
+            self._told_ns["lost"] = now
+            self._told["seq_gaps"] += new["seq_gaps"]
+        return out
 
     def policy_lost(self) -> None:
         """The policy's liveliness token went away: brake now, not at the TTL."""
@@ -158,9 +169,7 @@ class Executor:
         d = self.safety.tick(now, measured, summary, action)
         self.state, self.reason = d.state_name, d.reason
         out.events += [self._event(now, e) for e in d.events]
-        dropped = self._drop_event(now)
-        if dropped is not None:
-            out.events.append(self._event(now, dropped))
+        out.events += [self._event(now, e) for e in self._drop_events(now)]
         if d.kind == "stop":
             if self.arm.engaged or self.braked:
                 self.arm.disengage()

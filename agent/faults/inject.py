@@ -222,10 +222,10 @@ class ShadowRelay:
             a = m.decode(sample.payload.to_bytes(), m.Action)
         except m.MessageError:
             return
+        self.seq += 1  # numbered before the loss, as a lossy bus loses numbered messages
         if self.rng.random() < self.drop_p:
             self.dropped += 1
             return
-        self.seq += 1
         out = dataclasses.replace(a, seq=self.seq, source="shadow-relay").encode()
         with self._cv:
             heapq.heappush(self._heap, (time.monotonic() + self.delay_s, self.seq, out))
