@@ -13,6 +13,7 @@ to ECoT's real step lengths (budget.py) so that latency reflects real traces.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -111,6 +112,27 @@ def batching_contrast(policy, engine, frames, budget) -> dict:
 
 
 def run(args) -> int:
+    if not args.json:
+        print(table(measure(args)))
+        return 0
+    # --json prints one JSON object on stdout: vLLM logs to stdout (its handler and its engine
+    # process), so everything else goes to stderr meanwhile, at the Python and the fd level.
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            report = measure(args)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def measure(args) -> dict:
+    """Every requested mode on the same frames, in one process: the report."""
     from .runtime import ReasonerSpec, build_reasoner
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if "ecot" not in modes:
@@ -164,8 +186,7 @@ def run(args) -> int:
         res.pop("_decisions")
     base.close()
     report["load_average_end"] = list(os.getloadavg())
-    print(json.dumps(report, indent=2) if args.json else table(report))
-    return 0
+    return report
 
 
 def identical(ref, got) -> bool:
