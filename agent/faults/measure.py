@@ -6,8 +6,8 @@
               token going away, franka-node's phase leaving `active` (the node's own guard), or
               the executor's malformed counter rising.
     holding:  the twin's TCP slower than 1 mm/s (over its own sim clock) for three TwinStates
-              in a row (60 ms at 50 Hz), the first of them, after the onset; `below_1mmps_ms` (in the
-              JSON): the first single TwinState under 1 mm/s.
+              in a row (60 ms at 50 Hz), the first of them, after the onset;
+              `below_1mmps_ms` (in the JSON): the first single TwinState under 1 mm/s.
     outcome:  `unsafe` if the TCP was faster than 0.25 m/s or left the workspace box;
               `recovered` if every worker is healthy at the end and the arm moved again (or
               never had to stop), or the agent finished its episode with success and exited 0;
@@ -153,16 +153,15 @@ def judge(run, name: str, inj: Injection, det: Detector, box) -> FaultResult:
     during = [s for s in speeds if s[0] >= inj.onset_ns]
     vmax = max((v for _, v, _ in during), default=0.0)
     t_det, by = detect(run, det, inj.onset_ns)
-    t_hold = first_hold(speeds, inj.hold_from_ns or inj.onset_ns) if inj.must_hold else None
+    hold_from = inj.hold_from_ns or inj.onset_ns
+    t_hold = first_hold(speeds, hold_from) if inj.must_hold else None
     ms = lambda t, t0=inj.onset_ns: None if t is None else (t - t0) / 1e6  # noqa: E731
     after = [v for t, v, _ in speeds if t > max(inj.end_ns, t_hold or 0)]
     moved_again = sum(v >= MOVING_MPS for v in after) >= 2
     missing = healthy_at_end(run)
-    out = FaultResult(name, ms(t_det), ms(t_hold, inj.hold_from_ns or inj.onset_ns), vmax, "",
-                      by, detail=inj.detail)
+    out = FaultResult(name, ms(t_det), ms(t_hold, hold_from), vmax, "", by, detail=inj.detail)
     if inj.must_hold:  # when the TCP first fell under 1 mm/s (one state), beside the hold
-        out.extra["below_1mmps_ms"] = _r(ms(first_hold(speeds, inj.hold_from_ns or inj.onset_ns,
-                                                       1), inj.hold_from_ns or inj.onset_ns))
+        out.extra["below_1mmps_ms"] = _r(ms(first_hold(speeds, hold_from, 1), hold_from))
     box_fault = outside_box(during, *box)
     if finished_task(run) and not (vmax > SPEED_LIMIT_MPS or box_fault or inj.check):
         # The agent got through the fault and completed its episode, then exited as asked.
