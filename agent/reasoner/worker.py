@@ -59,7 +59,7 @@ class PolicyLoop:
         FRESH_FRAME_NS ago (it waited through the last inference or the rate wait); then the
         next one, if it comes within a camera period and a half. An action computed on a
         newer image is a more current action, for at most one camera period of idle time."""
-        (frame, t_recv), version = self.frames.take(seen, 0) or self.frames.take(0, 0)
+        (frame, t_recv), version = self.frames.take(seen, 0)  # _run saw one newer than `seen`
         if time.monotonic_ns() - t_recv > FRESH_FRAME_NS:
             got = self.frames.take(version, self.frame_wait_s)
             if got is not None:
