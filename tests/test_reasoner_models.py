@@ -16,17 +16,18 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.getbasetemp() / "reasoner-ckpt"
 
 
-def test_twin_trains_saves_and_loads(tmp_path):
+@pytest.mark.parametrize("stem,patch_px,n_img", [("patch", 28, 64), ("conv", 32, 49)])
+def test_twin_trains_saves_and_loads(tmp_path, stem, patch_px, n_img):
     from agent.reasoner.models.twin import TwinConfig, TwinPolicy, preprocess
     from agent.reasoner.tokenizer import build_tokenizer
     torch.manual_seed(0)
     tok = build_tokenizer()
-    model = TwinPolicy(TwinConfig(vocab_size=len(tok)))
+    model = TwinPolicy(TwinConfig(vocab_size=len(tok), vision_stem=stem, patch_px=patch_px))
     text = ecot.prompt_text("put the carrot in the pot") + " " + corpus.BRIDGE_EXAMPLE
     ids = torch.tensor([[tok.bos_token_id] + tok.encode(text, add_special_tokens=False)])
     pix = preprocess(np.zeros((224, 224, 3), np.uint8))
     out = model(input_ids=ids, pixel_values=pix, labels=ids)
-    assert out.logits.shape == (1, ids.shape[1] + 64, len(tok))
+    assert out.logits.shape == (1, ids.shape[1] + n_img, len(tok))
     out.loss.backward()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     first = out.loss.item()
@@ -40,10 +41,19 @@ def test_twin_trains_saves_and_loads(tmp_path):
     size_mb = sum(f.stat().st_size for f in (tmp_path / "twin").rglob("*") if f.is_file()) / 1e6
     assert size_mb <= 30
     again = TwinPolicy.load(tmp_path / "twin")
+    assert again.cfg.vision_stem == stem
     with torch.no_grad():
         a = model(input_ids=ids, pixel_values=pix).logits
         b = again(input_ids=ids, pixel_values=pix).logits
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_twin_config_names_the_fix():
+    from agent.reasoner.models.twin import TwinConfig
+    with pytest.raises(ValueError, match="set patch_px to 32"):
+        TwinConfig(vision_stem="conv")
+    with pytest.raises(ValueError, match="one of"):
+        TwinConfig(vision_stem="resnet")
 
 
 @pytest.mark.parametrize("layout", ["twin", "openvla"])

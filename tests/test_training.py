@@ -112,3 +112,41 @@ def test_refuses_to_overwrite_a_run(tiny_data, tmp_path):
     from agent.training.cli import run
     assert run(_args(tiny_data, tmp_path / "c", steps=1)) == 0
     assert run(_args(tiny_data, tmp_path / "c", steps=2)) == 2
+
+
+def test_augmentation_shifts_and_brightens_within_bounds():
+    from agent.training.data import augment_image
+    img = np.zeros((224, 224, 3), np.uint8)
+    img[100:110, 100:110] = 200                      # a 10 px "cube"
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(40):
+        out = augment_image(img, rng, shift_px=4, brightness=0.1)
+        assert out.shape == img.shape and out.dtype == np.uint8
+        ys, xs = np.nonzero(out[..., 0] > 100)
+        assert 96 <= ys.min() <= 104 and 96 <= xs.min() <= 104   # moved by at most 4 px
+        assert 180 <= out[ys[0], xs[0], 0] <= 220                # 200 * (1 +- 0.1)
+        seen.add((int(ys.min()), int(xs.min())))
+    assert len(seen) > 5                                          # it does move
+    assert np.array_equal(augment_image(img, rng, 0, 0.0), img)
+
+
+def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
+    """--init-from: the new run's decoder starts as the checkpoint's (its tokenizer copied in);
+    the vision tower is new; a decoder of another shape is refused, naming the flags."""
+    import torch
+    from agent.training.cli import run
+    from agent.reasoner.models.twin import TwinPolicy
+    assert run(_args(tiny_data, tmp_path / "src", steps=2, vision_stem="patch")) == 0
+    src = TwinPolicy.load(tmp_path / "src" / "export")
+    assert run(_args(tiny_data, tmp_path / "dst", steps=1, lr=1e-9, warmup=1,
+                     init_from=str(tmp_path / "src" / "export"))) == 0
+    dst = TwinPolicy.load(tmp_path / "dst" / "export")
+    assert dst.cfg.vision_stem == "conv" and src.cfg.vision_stem == "patch"
+    a, b = src.llm.state_dict(), dst.llm.state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert (tmp_path / "dst" / "tokenizer" / "tokenizer.json").read_text() == \
+        (tmp_path / "src" / "export" / "tokenizer.json").read_text()
+    with pytest.raises(ValueError, match="--hidden/--layers"):
+        run(_args(tiny_data, tmp_path / "bad", steps=1, hidden=128,
+                  init_from=str(tmp_path / "src" / "export")))

@@ -33,6 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-episodes", type=int, default=0, help="0: all")
     p.add_argument("--hidden", type=int, default=TrainConfig.hidden)
     p.add_argument("--layers", type=int, default=TrainConfig.layers)
+    p.add_argument("--vision-stem", choices=("conv", "patch"), default=TrainConfig.vision_stem,
+                   help="conv: a small CNN (49 image tokens); patch: linear ViT patches (64)")
+    p.add_argument("--shift-px", type=int, default=TrainConfig.shift_px,
+                   help="augmentation: random image shift up to this many pixels (0: none)")
+    p.add_argument("--brightness", type=float, default=TrainConfig.brightness,
+                   help="augmentation: brightness factor 1 +- this (0: none)")
+    p.add_argument("--init-from", default="", metavar="CKPT",
+                   help="start the decoder (and take the tokenizer) from a twin checkpoint")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")
@@ -45,7 +53,7 @@ def config_from_args(args) -> TrainConfig:
     return TrainConfig(**kw, bf16=not args.no_bf16)
 
 
-def _tokenizer(out: Path, episodes, resume: bool):
+def _tokenizer(out: Path, episodes, resume: bool, init_from: str = ""):
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner.tokenizer import build_tokenizer
     from .data import tokenizer_texts
@@ -54,6 +62,12 @@ def _tokenizer(out: Path, episodes, resume: bool):
         return PreTrainedTokenizerFast.from_pretrained(tdir)
     if resume:
         raise FileNotFoundError(f"--resume: no {tdir}; start without --resume")
+    if init_from:
+        if not (Path(init_from) / "tokenizer.json").exists():
+            raise FileNotFoundError(f"--init-from {init_from}: no tokenizer.json there")
+        tok = PreTrainedTokenizerFast.from_pretrained(init_from)
+        tok.save_pretrained(tdir)
+        return tok
     tok = build_tokenizer(texts=tokenizer_texts(episodes))
     tok.save_pretrained(tdir)
     return tok
@@ -82,7 +96,7 @@ def run(args) -> int:
         n = json.loads((out / "episodes.json").read_text())["n_episodes"]
         episodes = episodes[:n]
     (out / "episodes.json").write_text(json.dumps({"n_episodes": len(episodes)}))
-    tok = _tokenizer(out, episodes, args.resume)
+    tok = _tokenizer(out, episodes, args.resume, cfg.init_from)
     trainer = Trainer(cfg, episodes, stats, tok)
     resumed = args.resume and trainer.load_state()
     log_path = out / "log.jsonl"

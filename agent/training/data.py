@@ -139,10 +139,12 @@ class Batcher:
     """Seeded sampling of (step, stale?) pairs; the whole state is the numpy generator's."""
 
     def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
-                 seed: int, stale_prob: float = 0.0, max_lag: int = 2):
+                 seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
+                 brightness: float = 0.0):
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
+        self.shift_px, self.brightness = shift_px, brightness
         self.rng = np.random.default_rng(seed)
 
     def state(self) -> dict:
@@ -160,11 +162,31 @@ class Batcher:
             step = self.steps[i]
             src = self.episodes[step.episode][step.t - lag] if s_ and step.t >= lag else None
             items.append((step, src))
-        return collate(self.enc, items)
+        augment = None
+        if self.shift_px or self.brightness:
+            augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
+        return collate(self.enc, items, augment)
 
 
-def collate(enc: Encoder, items):
-    """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values."""
+def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
+                  brightness: float) -> np.ndarray:
+    """A random shift of up to `shift_px` each way (edge-padded, the size kept) and a brightness
+    factor in 1 +- `brightness`; uint8 in, uint8 out."""
+    out = img
+    if shift_px:
+        h, w = img.shape[:2]
+        padded = np.pad(img, ((shift_px, shift_px), (shift_px, shift_px), (0, 0)), mode="edge")
+        dy, dx = rng.integers(0, 2 * shift_px + 1, 2)
+        out = padded[dy:dy + h, dx:dx + w]
+    if brightness:
+        factor = 1.0 + rng.uniform(-brightness, brightness)
+        out = np.clip(out.astype(np.float32) * factor, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(out)
+
+
+def collate(enc: Encoder, items, augment=None):
+    """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
+    through `augment`, uint8 HxWx3 -> same, when given)."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
@@ -179,6 +201,7 @@ def collate(enc: Encoder, items):
         labels[b, :len(l)] = torch.tensor(l)
         groups[b, :len(g)] = torch.tensor(g)
         mask[b, :len(i)] = 1
-    pixels = torch.cat([preprocess(decode_image(step.image_jpeg).copy()) for step, _ in items])
+    augment = augment or (lambda img: img.copy())
+    pixels = torch.cat([preprocess(augment(decode_image(step.image_jpeg))) for step, _ in items])
     return {"input_ids": ids, "attention_mask": mask, "labels": labels, "groups": groups,
             "pixel_values": pixels}

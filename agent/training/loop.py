@@ -47,6 +47,10 @@ class TrainConfig:
     max_episodes: int = 0        # 0: all complete episodes
     hidden: int = 256            # decoder width (head_dim 64)
     layers: int = 4              # decoder layers
+    vision_stem: str = "conv"    # "conv" (a small CNN, 49 image tokens) or "patch" (ViT patches, 64)
+    shift_px: int = 4            # image augmentation: random shift up to this many pixels
+    brightness: float = 0.1      # image augmentation: brightness factor 1 +- this
+    init_from: str = ""          # a twin checkpoint whose decoder (and tokenizer) start the run
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -110,12 +114,16 @@ class Trainer:
         train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed)
         self.enc = D.Encoder(tokenizer)
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
-                                 cfg.stale_prob)
+                                 cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness)
         self.val = renumber(val)
         heads = max(1, cfg.hidden // 64)
         self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
-                                 layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden)
+                                 layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden,
+                                 vision_stem=cfg.vision_stem,
+                                 patch_px=32 if cfg.vision_stem == "conv" else 28)
         self.model = TwinPolicy(self.model_cfg).train()
+        if cfg.init_from:
+            self._init_decoder(cfg.init_from)
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
         no_decay = [p for n, p in self.model.named_parameters() if p.ndim < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -123,6 +131,18 @@ class Trainer:
                                      lr=cfg.lr, betas=(0.9, 0.95), fused=False)
         self.step = 0
         self.n_train_steps = len(self.batcher.steps)
+
+    def _init_decoder(self, ckpt_dir: str) -> None:
+        """The decoder's weights from a twin checkpoint (same tokenizer and decoder shape); the
+        vision tower and projector stay freshly initialised."""
+        from agent.reasoner.models.twin import TwinPolicy
+        src = TwinPolicy.load(ckpt_dir)
+        mine, theirs = self.model.llm.state_dict(), src.llm.state_dict()
+        bad = [k for k in mine if k not in theirs or theirs[k].shape != mine[k].shape]
+        if bad:
+            raise ValueError(f"--init-from {ckpt_dir}: its decoder does not match this run's "
+                             f"(--hidden/--layers or the tokenizer differ; first mismatch {bad[0]})")
+        self.model.llm.load_state_dict(theirs)
 
     @property
     def n_params(self) -> int:

@@ -1,6 +1,13 @@
-"""Teacher-forced action error of a checkpoint on recorded steps: the 7 action ids read off the
-logits (argmax over the action bins, the ground-truth trace in the context), decoded and compared
-with the label. `python -m agent.training.metrics --checkpoint DIR --data DIR [--episodes -8:]`"""
+"""Action error of a checkpoint on recorded steps, two ways.
+
+Teacher-forced (default): the 7 action ids read off the logits (argmax over the action bins, the
+ground-truth trace in the context), decoded and compared with the label.
+Free-running (`--free`): the model writes its own trace greedily, as in closed loop, then its
+action; this is the figure that predicts closed-loop behaviour (a wrong "the cube is held" in the
+model's own trace takes its action with it). It also scores the trace: the subtask against the
+demonstration's and the mean pixel error of the VISIBLE OBJECTS boxes.
+
+`python -m agent.training.metrics --checkpoint DIR --data DIR [--episodes -8:] [--free]`"""
 
 from __future__ import annotations
 
@@ -50,19 +57,70 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
             "n": int(len(pred))}
 
 
+def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
+                       max_new_tokens: int = 400) -> dict:
+    """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "no_action", "n"}: greedy generation
+    of the whole trace and action on `max_steps` evenly spaced recorded steps."""
+    import torch
+    from transformers import PreTrainedTokenizerFast
+    from agent.reasoner import ecot
+    from agent.reasoner.actions import ActionTokenizer, load_stats
+    from agent.reasoner.models.twin import TwinPolicy, preprocess
+    from . import data as D
+    model = TwinPolicy.load(ckpt_dir).eval()
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
+    acts, stats = ActionTokenizer(len(tok)), load_stats(f"{ckpt_dir}/dataset_statistics.json")
+    action_id = tok.convert_tokens_to_ids(ecot.ACTION)
+    episodes, _ = D.load_steps(data_dir, indices=indices)
+    steps = [s for ep in episodes for s in ep]
+    steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
+    err, grip, subtask, box, missing = [], [], [], [], 0
+    with torch.no_grad():
+        for s in steps:
+            prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
+                                                     add_special_tokens=False)
+            emb = model.llm.get_input_embeddings()(torch.tensor([prompt]))
+            img = model.image_embeds(preprocess(D.decode_image(s.image_jpeg).copy()))
+            embeds = torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
+            out = model.llm.generate(inputs_embeds=embeds, max_new_tokens=max_new_tokens,
+                                     attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
+                                     do_sample=False, eos_token_id=tok.eos_token_id,
+                                     pad_token_id=tok.pad_token_id)[0].tolist()
+            if action_id not in out or len(out) < out.index(action_id) + 8:
+                missing += 1
+                continue
+            k = out.index(action_id)
+            pred = acts.decode(out[k + 1:k + 8])
+            err.append(np.abs(stats.unnormalize(pred)[:3] - stats.unnormalize(s.action_norm)[:3]))
+            grip.append((pred[6] > 0.5) == (s.action_norm[6] > 0.5))
+            mine, truth = ecot.parse_trace(tok.decode(out[:k])), ecot.parse_trace(s.reasoning)
+            subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
+            a, b = (sorted(ecot.parse_boxes(t.get(ecot.VISIBLE))) for t in (mine, truth))
+            if a and len(a) == len(b) and [n for n, _ in a] == [n for n, _ in b]:
+                box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
+    mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None
+    return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
+            "box_px": mean(box), "boxes_scored": len(box), "no_action": missing, "n": len(steps)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--episodes", default="-8:", help="python slice of episode indices, e.g. -8:")
-    p.add_argument("--max-steps", type=int, default=256)
+    p.add_argument("--max-steps", type=int, default=0, help="steps scored (0: 256, --free 48)")
+    p.add_argument("--free", action="store_true",
+                   help="free-running: the model writes its own trace before the action")
     args = p.parse_args(argv)
     lo, _, hi = args.episodes.partition(":")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
     from pathlib import Path
     n = len(list(Path(args.data).glob("data/chunk-*/episode_*.parquet")))
     idx = list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
-    print(json.dumps(action_error(args.checkpoint, args.data, idx, args.max_steps)))
+    if args.free:
+        print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48)))
+    else:
+        print(json.dumps(action_error(args.checkpoint, args.data, idx, args.max_steps or 256)))
     return 0
 
 

@@ -26,7 +26,8 @@ IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
 @dataclass(frozen=True)
 class TwinConfig:
     image_size_px: int = 224
-    patch_px: int = 28            # 8 x 8 = 64 image tokens
+    patch_px: int = 28            # 8 x 8 = 64 image tokens ("conv": 32, 7 x 7 = 49)
+    vision_stem: str = "patch"    # "patch": one linear patch embedding; "conv": a small CNN
     vision_width: int = 192
     vision_layers: int = 2
     vision_heads: int = 3
@@ -38,6 +39,16 @@ class TwinConfig:
     max_positions: int = 1024
     tie_embeddings: bool = True
     init_std: float = 0.02
+
+    def __post_init__(self):
+        if self.vision_stem not in VISION_STEMS:
+            raise ValueError(f"vision_stem {self.vision_stem!r}: one of {sorted(VISION_STEMS)}")
+        if self.vision_stem == "conv" and self.patch_px != ConvStem.STRIDE_PX:
+            raise ValueError(f"vision_stem 'conv' downsamples by {ConvStem.STRIDE_PX}: "
+                             f"set patch_px to {ConvStem.STRIDE_PX}, not {self.patch_px}")
+        if self.image_size_px % self.patch_px:
+            raise ValueError(f"image_size_px {self.image_size_px} is not a multiple of "
+                             f"patch_px {self.patch_px}")
 
     @property
     def num_image_tokens(self) -> int:
@@ -53,12 +64,39 @@ class TwinConfig:
                            initializer_range=self.init_std, architectures=["LlamaForCausalLM"])
 
 
+class ConvStem(nn.Module):
+    """224 px -> 7 x 7 tokens through convolutions that keep small details (a 10 px cube, the
+    fingers' gap): 4 px patches, two stride-2 3x3 convs (GroupNorm, GELU) to a 14 x 14 map, then
+    each 2 x 2 block folded into one token and projected to the vision width."""
+
+    STRIDE_PX = 32
+
+    def __init__(self, width: int):
+        super().__init__()
+
+        def block(c_in, c_out, k, stride):
+            return [nn.Conv2d(c_in, c_out, k, stride=stride, padding=(k - 1) // 2 if k > stride else 0),
+                    nn.GroupNorm(8, c_out), nn.GELU()]
+
+        self.body = nn.Sequential(*block(3, 48, 4, 4), *block(48, 96, 3, 2), *block(96, 128, 3, 2),
+                                  nn.Conv2d(128, 128, 3, padding=1), nn.GELU(),
+                                  nn.PixelUnshuffle(2), nn.Conv2d(4 * 128, width, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+
+VISION_STEMS = ("patch", "conv")
+
+
 class TwinVision(nn.Module):
-    """Patchify -> learned positions -> pre-norm transformer encoder -> LayerNorm."""
+    """Patchify (or the conv stem) -> learned positions -> pre-norm transformer encoder ->
+    LayerNorm."""
 
     def __init__(self, cfg: TwinConfig):
         super().__init__()
-        self.patch = nn.Conv2d(3, cfg.vision_width, cfg.patch_px, stride=cfg.patch_px)
+        self.patch = ConvStem(cfg.vision_width) if cfg.vision_stem == "conv" else \
+            nn.Conv2d(3, cfg.vision_width, cfg.patch_px, stride=cfg.patch_px)
         self.pos = nn.Parameter(torch.randn(1, cfg.num_image_tokens, cfg.vision_width) * 0.02)
         layer = nn.TransformerEncoderLayer(cfg.vision_width, cfg.vision_heads,
                                            4 * cfg.vision_width, dropout=0.0, activation="gelu",
