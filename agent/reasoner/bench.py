@@ -31,7 +31,9 @@ INSTRUCTION = "put the red block in the blue bowl"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="tiny", help="checkpoint dir, `twin` or `tiny`")
-    p.add_argument("--engine", default="transformers", choices=["transformers", "vllm"])
+    p.add_argument("--engine", default="transformers",
+                   choices=["transformers", "transformers-cb", "vllm"],
+                   help="transformers-cb: transformers' own continuous batching (the contrast)")
     p.add_argument("--modes", default=ALL_MODES, help=f"comma list (default {ALL_MODES})")
     p.add_argument("--steps", type=int, default=12, help="timed control steps per mode")
     p.add_argument("--warmup", type=int, default=2, help="untimed steps first (bootstrap)")
@@ -178,7 +180,7 @@ def measure(args) -> dict:
     if "fast-exact" in report["modes"]:
         report["modes"]["fast-exact"]["identical_to_ecot"] = identical(
             ref["_decisions"], report["modes"]["fast-exact"]["_decisions"])
-    if args.engine == "transformers":
+    if args.engine.startswith("transformers"):
         report["batching"] = batching_contrast(policy, engine, frames, budget)
     if args.duration_s > 0:
         report["soak"] = soak(make_scheduler(modes[-1], engine, budget), frames, args.duration_s)

@@ -78,7 +78,7 @@ class HFGreedySession(GreedySession):
 
 
 class ContinuousEngine(Engine):
-    name = "transformers"
+    name = "transformers-cb"
 
     def __init__(self, policy, num_blocks: int = 1024, page_size: int = 16,
                  max_batch_tokens: int = 2048, prefix_sharing: bool = True, cpu_threads: int = 1,

@@ -1,0 +1,83 @@
+"""The transformers engine's own continuous batching (engines/batched.py): the same greedy tokens
+as a full forward without a cache, whether a request runs alone or among others that finish at
+other times (a finished row's slot is refilled by the last row), prefix sharing, and clear
+failures."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+
+from agent.reasoner.engines import make_engine  # noqa: E402
+from agent.reasoner.engines.base import GenRequest  # noqa: E402
+from agent.reasoner.models.load import load_policy  # noqa: E402
+
+# The shipped checkpoint: trained, so its greedy choices are decisive (a random model's near-ties
+# would make "the same tokens" a test of float rounding rather than of the cache).
+SHIPPED = Path(__file__).resolve().parents[1] / "agent/reasoner/checkpoints/twin-v1"
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return load_policy(SHIPPED)
+
+
+@pytest.fixture(scope="module")
+def engine(policy):
+    eng = make_engine("transformers", policy)
+    yield eng
+    eng.close()
+
+
+def _prompts(policy, n):
+    rng = np.random.default_rng(0)
+    img = policy.encode_image(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8))
+    base = policy.prefix_ids("put the red cube in the bowl", img)
+    tag = list(policy.tag_ids["TASK:"])
+    return [base + tag + rng.integers(3, 1700, k).tolist() for k in range(1, n + 1)]
+
+
+def _reference(policy, prompt, n):
+    """Greedy by full forwards over the whole sequence, no cache at all."""
+    ids = list(prompt)
+    with torch.no_grad():
+        for _ in range(n):
+            ids.append(int(policy.lm(input_ids=torch.tensor([ids])).logits[0, -1].argmax()))
+    return ids[len(prompt):]
+
+
+def test_batched_rows_match_uncached_greedy(policy, engine):
+    budgets = [12, 40, 5, 25, 33]           # rows finish at different steps and are compacted
+    reqs = [GenRequest(tuple(p), b) for p, b in zip(_prompts(policy, len(budgets)), budgets)]
+    together = engine.generate(reqs)
+    for req, res in zip(reqs, together):
+        assert res.ids == _reference(policy, req.prompt_ids, req.max_new_tokens)
+        assert len(res.ids) == req.max_new_tokens       # no stop ids: exactly the budget
+    # Every request after the first shares the frame's prefix (BOS + image + instruction + tag).
+    shared = len(reqs[0].prompt_ids) - 1
+    assert all(r.cached_tokens >= shared for r in together[1:])
+
+
+def test_stop_ids_end_a_row_and_are_included(policy, engine):
+    prompt = tuple(_prompts(policy, 1)[0])
+    free = engine.generate([GenRequest(prompt, 30)])[0].ids
+    stop = free[6]
+    first = free.index(stop)
+    out = engine.generate([GenRequest(prompt, 30, stop_ids=(stop,))])[0].ids
+    assert out == free[:first + 1]
+
+
+def test_too_long_is_refused_and_close_fails_pending(policy):
+    eng = make_engine("transformers", policy, max_len=64)
+    try:
+        fut = eng.submit([GenRequest(tuple(range(3, 60)), 10)])[0]
+        with pytest.raises(ValueError, match="max_len 64"):
+            fut.result(timeout=5)
+    finally:
+        eng.close()
+    late = eng.submit([GenRequest((1, 2, 3), 4)])[0]
+    with pytest.raises(RuntimeError, match="closed"):
+        late.result(timeout=5)
