@@ -132,6 +132,11 @@ class PolicyConfig:
     # Reasoner: the key in dataset_statistics.json used to un-normalise actions.
     unnorm_key: str = ""
     device: Literal["cpu", "cuda"] = "cpu"
+    # Reasoner: the nice value of its model threads (0..19; the bus's threads keep theirs). The
+    # model is the one CPU hog; at nice 10 the executor's receiving threads, the twin and the
+    # camera preempt it whenever they wake (`bench executor` on 2 cores: action delivery to the
+    # executor p99 19 -> 10-12 ms, capture-to-command overhead p99 33 -> 19-23 ms).
+    cpu_nice: int = 10
 
     def __post_init__(self):
         from .reasoner.schedulers import SCHEDULERS  # the explicit registry; no torch
@@ -142,6 +147,7 @@ class PolicyConfig:
         require(0.5 <= self.rate_hz <= 50, "policy.rate_hz", "must be within 0.5..50 Hz")
         require(0.05 <= self.action_ttl_s <= 2.0, "policy.action_ttl_s",
                 "must be within 0.05..2 s; a stale action must never move the arm")
+        require(0 <= self.cpu_nice <= 19, "policy.cpu_nice", "must be within 0..19")
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,45 @@ def test_out_of_range_safety_limit_is_an_error(tmp_path):
         load_config(write(tmp_path, "safety:\n  max_step_translation_m: 0.5\n"))
 
 
+def test_policy_nice_out_of_range_names_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"policy.cpu_nice.*0..19"):
+        load_config(write(tmp_path, "policy:\n  cpu_nice: 25\n"))
+
+
+def test_reasoner_lowers_only_its_own_threads():
+    """policy.cpu_nice: the calling thread (and threads it starts) go to the nice value; a
+    thread started before keeps its own."""
+    import os
+    import threading
+    from agent.reasoner.worker import lower_priority
+    seen = {}
+
+    def before_body():
+        ready.wait()
+        seen["before"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    ready = threading.Event()
+    early = threading.Thread(target=before_body)
+    early.start()
+
+    def body():
+        lower_priority(7)
+        late = threading.Thread(target=lambda: seen.update(
+            late=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+        late.start()
+        late.join()
+        seen["self"] = os.getpriority(os.PRIO_PROCESS, 0)
+        ready.set()
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    early.join()
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    assert seen["self"] == seen["late"] == 7     # a value, not an increment
+    assert seen["before"] == base
+
+
 def test_real_mode_refuses_auto_arm(tmp_path):
     text = ("mode: real\ncamera: {driver: realsense}\npolicy: {kind: reasoner}\n"
             "executor: {arm_on_start: true}\n")

@@ -145,6 +145,12 @@ def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
     assert dst.cfg.vision_stem == "conv" and src.cfg.vision_stem == "patch"
     a, b = src.llm.state_dict(), dst.llm.state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    # Same stem: the vision tower comes along too.
+    assert run(_args(tiny_data, tmp_path / "dst2", steps=1, lr=1e-9, warmup=1,
+                     init_from=str(tmp_path / "dst" / "export"))) == 0
+    again = TwinPolicy.load(tmp_path / "dst2" / "export")
+    v1, v2 = dst.vision.state_dict(), again.vision.state_dict()
+    assert all(torch.allclose(v1[k], v2[k], atol=1e-6) for k in v1)
     assert (tmp_path / "dst" / "tokenizer" / "tokenizer.json").read_text() == \
         (tmp_path / "src" / "export" / "tokenizer.json").read_text()
     with pytest.raises(ValueError, match="--hidden/--layers"):

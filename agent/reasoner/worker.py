@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 
@@ -122,11 +123,23 @@ class PolicyLoop:
             t_ready_mono_ns=t_ready, t_ready_wall_ns=t_ready_wall))
 
 
+def lower_priority(nice: int) -> None:
+    """The calling thread, and every thread it starts from now on (the engine's, torch's), at
+    `nice`; the bus's threads, started before, keep theirs (on Linux a nice value is per thread)."""
+    if nice > 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError as e:  # never fatal: the worker runs, only less politely
+            log.warning("policy: could not lower the model's CPU priority to nice %d (%s)",
+                        nice, e.strerror or e)
+
+
 def body(ctx: WorkerContext) -> None:
     from .runtime import build_reasoner, spec_from_config
     spec = spec_from_config(ctx.cfg)
     log.info("policy: loading %s (%s engine, mode %s, %s)", spec.model, spec.engine, spec.mode,
              spec.device)
+    lower_priority(ctx.cfg.policy.cpu_nice)
     reasoner = build_reasoner(spec)
     try:
         loop = PolicyLoop(ctx, reasoner)

@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--brightness", type=float, default=TrainConfig.brightness,
                    help="augmentation: brightness factor 1 +- this (0: none)")
     p.add_argument("--init-from", default="", metavar="CKPT",
-                   help="start the decoder (and take the tokenizer) from a twin checkpoint")
+                   help="start from a twin checkpoint: its decoder and tokenizer, and its vision "
+                        "tower where the shapes match")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")
@@ -108,7 +109,9 @@ def run(args) -> int:
     print(f"{len(episodes)} episodes ({trainer.n_train_steps} training steps, "
           f"{len(trainer.val)} held out), {trainer.n_params / 1e6:.2f} M parameters, "
           f"loaded in {time.monotonic() - t_load:.0f} s; "
-          + (f"resumed at step {trainer.step}" if resumed else "from scratch"), flush=True)
+          + (f"resumed at step {trainer.step}" if resumed else
+             f"initialised from {cfg.init_from} ({', '.join(trainer.init_parts)})"
+             if trainer.init_parts else "from scratch"), flush=True)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     import torch

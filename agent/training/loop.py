@@ -50,7 +50,8 @@ class TrainConfig:
     vision_stem: str = "conv"    # "conv" (a small CNN, 49 image tokens) or "patch" (ViT patches, 64)
     shift_px: int = 4            # image augmentation: random shift up to this many pixels
     brightness: float = 0.1      # image augmentation: brightness factor 1 +- this
-    init_from: str = ""          # a twin checkpoint whose decoder (and tokenizer) start the run
+    init_from: str = ""          # a twin checkpoint that starts the run: its decoder and tokenizer,
+                                 # and its vision tower where the shapes match
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -122,8 +123,9 @@ class Trainer:
                                  vision_stem=cfg.vision_stem,
                                  patch_px=32 if cfg.vision_stem == "conv" else 28)
         self.model = TwinPolicy(self.model_cfg).train()
+        self.init_parts: list[str] = []
         if cfg.init_from:
-            self._init_decoder(cfg.init_from)
+            self._init_from(cfg.init_from)
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
         no_decay = [p for n, p in self.model.named_parameters() if p.ndim < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -132,9 +134,10 @@ class Trainer:
         self.step = 0
         self.n_train_steps = len(self.batcher.steps)
 
-    def _init_decoder(self, ckpt_dir: str) -> None:
-        """The decoder's weights from a twin checkpoint (same tokenizer and decoder shape); the
-        vision tower and projector stay freshly initialised."""
+    def _init_from(self, ckpt_dir: str) -> None:
+        """The decoder's weights from a twin checkpoint (same tokenizer and decoder shape), and
+        its vision tower and projector too when their shape is this run's (same stem and
+        widths); otherwise those start fresh."""
         from agent.reasoner.models.twin import TwinPolicy
         src = TwinPolicy.load(ckpt_dir)
         mine, theirs = self.model.llm.state_dict(), src.llm.state_dict()
@@ -143,6 +146,12 @@ class Trainer:
             raise ValueError(f"--init-from {ckpt_dir}: its decoder does not match this run's "
                              f"(--hidden/--layers or the tokenizer differ; first mismatch {bad[0]})")
         self.model.llm.load_state_dict(theirs)
+        self.init_parts = ["decoder"]
+        for part in ("vision", "projector"):
+            a, b = getattr(self.model, part).state_dict(), getattr(src, part).state_dict()
+            if a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a):
+                getattr(self.model, part).load_state_dict(b)
+                self.init_parts.append(part)
 
     @property
     def n_params(self) -> int:
