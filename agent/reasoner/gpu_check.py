@@ -35,6 +35,7 @@ class CheckConfig:
     device: str = "cuda"
     steps: int = 4
     modes: tuple[str, ...] = ("ecot", "fast", "fast-async")
+    engine: str = "transformers"   # or "transformers-cb" (transformers' own continuous batching)
 
 
 def build_policy(cfg: CheckConfig):
@@ -95,16 +96,20 @@ def _modules(s: dict, lcfg, shape: str):
 def run_check(cfg: CheckConfig) -> dict:
     from .benchframes import synthetic
     from .budget import Budget
-    from .engines.hf import ContinuousEngine
+    from .engines import make_engine
     from .schedulers import Observation, make_scheduler
     t0 = time.monotonic()
     policy = build_policy(cfg)
     built_s = time.monotonic() - t0
     gpu = cfg.device == "cuda"
-    engine = ContinuousEngine(policy, num_blocks=512 if gpu else 256, page_size=32,
-                              max_batch_tokens=4096 if gpu else 2048)
+    if cfg.engine == "transformers-cb":
+        opts = dict(num_blocks=512 if gpu else 256, page_size=32,
+                    max_batch_tokens=4096 if gpu else 2048)
+    else:  # the KV pool: 10 rows of 1024 positions (7B bf16: 5.4 GB)
+        opts = dict(max_rows=10, max_len=1024)
+    engine = make_engine(cfg.engine, policy, **opts)
     frames = synthetic(cfg.steps + 1)
-    out = {"shape": cfg.shape, "device": cfg.device, "build_s": round(built_s, 1), "modes": {}}
+    out = {"shape": cfg.shape, "device": cfg.device, "engine": cfg.engine, "build_s": round(built_s, 1), "modes": {}}
     try:
         for mode in cfg.modes:
             sched = make_scheduler(mode, engine, Budget())
@@ -130,9 +135,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true", help="a tiny model on CPU (smoke test)")
     p.add_argument("--steps", type=int, default=4, help="timed control steps per mode")
+    p.add_argument("--engine", default="transformers", choices=("transformers", "transformers-cb"))
     args = p.parse_args(argv)
     cfg = CheckConfig(shape="tiny" if args.tiny else "7b", device="cpu" if args.tiny else "cuda",
-                      steps=args.steps)
+                      steps=args.steps, engine=args.engine)
     if cfg.device == "cuda":
         import torch
         if not torch.cuda.is_available():
