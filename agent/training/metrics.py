@@ -107,16 +107,20 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True)
-    p.add_argument("--episodes", default="-8:", help="python slice of episode indices, e.g. -8:")
+    p.add_argument("--episodes", default="-8:",
+                   help="a python slice of episode indices (-8:) or a comma list (288,310,340)")
     p.add_argument("--max-steps", type=int, default=0, help="steps scored (0: 256, --free 48)")
     p.add_argument("--free", action="store_true",
                    help="free-running: the model writes its own trace before the action")
     args = p.parse_args(argv)
-    lo, _, hi = args.episodes.partition(":")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
     from pathlib import Path
     n = len(list(Path(args.data).glob("data/chunk-*/episode_*.parquet")))
-    idx = list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
+    if ":" in args.episodes:
+        lo, _, hi = args.episodes.partition(":")
+        idx = list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
+    else:
+        idx = [int(x) for x in args.episodes.split(",") if x.strip()]
     if args.free:
         print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48)))
     else:
