@@ -206,19 +206,20 @@ class BatchedEngine(Engine):
                 self._rows.clear()
 
     def _admit(self, row: _Row) -> None:
+        """The prompt into a free slot: its cached prefix copied, the rest but its last token
+        prefilled; the last token then runs in the next decode step with the other rows (a
+        Fast ECoT fan's N+1 prompts, all inside the warmed one, cost one batched step)."""
         prompt = list(row.req.prompt_ids)
         slot = len(self._rows)
         n, src = self._longest_prefix(prompt)
-        n = min(n, len(prompt) - 1)                  # at least one token is run for the logits
+        n = min(n, len(prompt) - 1)
         if n > 0:
             self._dec.copy_prefix(src, n, slot)
-        logits = self._dec.forward(torch.tensor([prompt[n:]], device=self._dec.device),
-                                   [slot], [n])
-        row.length, row.cached = len(prompt), n
-        if n < len(prompt) - 1:          # a prompt wholly inside a cached one adds nothing
-            self._remember(prompt, slot)
+        if n < len(prompt) - 1:
+            self._dec.forward(torch.tensor([prompt[n:-1]], device=self._dec.device), [slot], [n])
+            self._remember(prompt[:-1], slot)
+        row.length, row.last, row.cached = len(prompt) - 1, prompt[-1], n
         self._rows.append(row)
-        self._emit(row, int(logits[0].argmax()))
 
     def _step(self) -> None:
         rows = self._rows
