@@ -90,6 +90,9 @@ def test_fast_is_n_plus_one_concurrent_requests(engine):
         del engine.submit
     fan = calls[-1]
     assert len(fan) == len(ecot.BRIDGE_ORDER)  # N + 1, in one submission
+    if engine.admits_in_order:  # the ACTION prompt first: it warms the cache for the rest
+        assert fan[0].prompt_ids[-1] == engine.policy.tag_ids[ecot.ACTION][0]
+        fan = fan[1:] + fan[:1]
     tag_ids = {engine.policy.tag_ids[t][0] for t in ecot.TAGS}
     for req, tag in zip(fan, ecot.BRIDGE_ORDER):
         assert req.prompt_ids[-1] == engine.policy.tag_ids[tag][0]  # ends with its own tag

@@ -61,6 +61,10 @@ class GreedySession(ABC):
 
 class Engine(ABC):
     name: str = ""
+    # True when requests of one `submit` are admitted in their order, each finding the prompts
+    # admitted before it in the prefix cache (so the longest of a shared-prefix group, put
+    # first, serves the others without a separate warming request).
+    admits_in_order: bool = False
 
     def __init__(self, policy):
         self.policy = policy

@@ -121,6 +121,7 @@ class _Decoder:
 
 class BatchedEngine(Engine):
     name = "transformers"
+    admits_in_order = True
 
     def __init__(self, policy, max_rows: int = 16, max_len: int = 0, prefix_cache: int = 4,
                  cpu_threads: int = 1, **_):

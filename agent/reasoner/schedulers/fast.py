@@ -52,9 +52,16 @@ class Fast(Scheduler):
             action = run_action(ctx, steps, stats)
         else:
             tags = list(self.order) + [ecot.ACTION]
-            if self.warm:
-                warm_prefix(ctx, self._prev)
-            results = [f.result() for f in fan_out(ctx, self._prev, tags)]  # synchronise
+            if self.warm and ctx.s.engine.admits_in_order:
+                # The ACTION prompt, of which every other is a prefix, admitted first warms the
+                # cache for the rest of the same submission.
+                futs = fan_out(ctx, self._prev, tags[-1:] + tags[:-1])
+                futs = futs[1:] + futs[:1]
+            else:
+                if self.warm:
+                    warm_prefix(ctx, self._prev)
+                futs = fan_out(ctx, self._prev, tags)
+            results = [f.result() for f in futs]  # synchronise
             steps = []
             for tag, res in zip(self.order, results):
                 content = ctx.content(res)
