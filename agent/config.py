@@ -135,7 +135,9 @@ class PolicyConfig:
     # Reasoner: the nice value of its model threads (0..19; the bus's threads keep theirs). The
     # model is the one CPU hog; at nice 10 the executor's receiving threads, the twin and the
     # camera preempt it whenever they wake (`bench executor` on 2 cores: action delivery to the
-    # executor p99 19 -> 10-12 ms, capture-to-command overhead p99 33 -> 19-23 ms).
+    # executor p99 19 -> 10-12 ms, capture-to-command overhead p99 33 -> 19-23 ms). The cost on a
+    # CPU-only twin run: the model gets less of the cores (closed-loop ecot 753 -> 874 ms a step,
+    # twin-v1, 2 cores); on a robot PC the model runs on the GPU. 0 turns it off.
     cpu_nice: int = 10
 
     def __post_init__(self):
