@@ -87,7 +87,8 @@ def test_training_lowers_the_loss_and_resume_is_exact(tiny_data, tmp_path):
     from agent.training.report import read_log
     from agent.reasoner.models.twin import TwinPolicy
 
-    assert run(_args(tiny_data, tmp_path / "a", steps=12)) == 0
+    aug = dict(shift_px=2, brightness=0.1)    # augmentation draws from the sampler's RNG
+    assert run(_args(tiny_data, tmp_path / "a", steps=12, **aug)) == 0
     rows = [r for r in read_log(tmp_path / "a" / "log.jsonl") if "loss" in r]
     assert len(rows) == 12
     assert np.mean([r["loss"] for r in rows[-3:]]) < np.mean([r["loss"] for r in rows[:3]])
@@ -97,8 +98,8 @@ def test_training_lowers_the_loss_and_resume_is_exact(tiny_data, tmp_path):
     assert json.loads((tmp_path / "a" / "export" / "config.json").read_text())["training"]["steps"] == 12
 
     # Interrupted at step 6, resumed to 12: the same losses as the straight run.
-    assert run(_args(tiny_data, tmp_path / "b", steps=12, stop_after=6)) == 0
-    assert run(_args(tiny_data, tmp_path / "b", steps=12, resume=True)) == 0
+    assert run(_args(tiny_data, tmp_path / "b", steps=12, stop_after=6, **aug)) == 0
+    assert run(_args(tiny_data, tmp_path / "b", steps=12, resume=True, **aug)) == 0
     resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
     assert [r["step"] for r in resumed] == list(range(1, 13))
     assert [r["loss"] for r in resumed] == pytest.approx([r["loss"] for r in rows], abs=1e-4)
@@ -137,16 +138,16 @@ def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
     import torch
     from agent.training.cli import run
     from agent.reasoner.models.twin import TwinPolicy
-    assert run(_args(tiny_data, tmp_path / "src", steps=2, vision_stem="patch")) == 0
+    assert run(_args(tiny_data, tmp_path / "src", steps=2)) == 0
     src = TwinPolicy.load(tmp_path / "src" / "export")
-    assert run(_args(tiny_data, tmp_path / "dst", steps=1, lr=1e-9, warmup=1,
+    assert run(_args(tiny_data, tmp_path / "dst", steps=1, lr=1e-9, warmup=1, vision_stem="conv",
                      init_from=str(tmp_path / "src" / "export"))) == 0
     dst = TwinPolicy.load(tmp_path / "dst" / "export")
     assert dst.cfg.vision_stem == "conv" and src.cfg.vision_stem == "patch"
     a, b = src.llm.state_dict(), dst.llm.state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
     # Same stem: the vision tower comes along too.
-    assert run(_args(tiny_data, tmp_path / "dst2", steps=1, lr=1e-9, warmup=1,
+    assert run(_args(tiny_data, tmp_path / "dst2", steps=1, lr=1e-9, warmup=1, vision_stem="conv",
                      init_from=str(tmp_path / "dst" / "export"))) == 0
     again = TwinPolicy.load(tmp_path / "dst2" / "export")
     v1, v2 = dst.vision.state_dict(), again.vision.state_dict()

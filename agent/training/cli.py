@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden", type=int, default=TrainConfig.hidden)
     p.add_argument("--layers", type=int, default=TrainConfig.layers)
     p.add_argument("--vision-stem", choices=("conv", "patch"), default=TrainConfig.vision_stem,
-                   help="conv: a small CNN (49 image tokens); patch: linear ViT patches (64)")
+                   help="patch: linear ViT patches (64 image tokens; twin-v1); conv: a small "
+                        "CNN (49)")
     p.add_argument("--shift-px", type=int, default=TrainConfig.shift_px,
                    help="augmentation: random image shift up to this many pixels (0: none)")
     p.add_argument("--brightness", type=float, default=TrainConfig.brightness,

@@ -47,9 +47,11 @@ class TrainConfig:
     max_episodes: int = 0        # 0: all complete episodes
     hidden: int = 256            # decoder width (head_dim 64)
     layers: int = 4              # decoder layers
-    vision_stem: str = "conv"    # "conv" (a small CNN, 49 image tokens) or "patch" (ViT patches, 64)
-    shift_px: int = 4            # image augmentation: random shift up to this many pixels
-    brightness: float = 0.1      # image augmentation: brightness factor 1 +- this
+    # The defaults are twin-v1's recipe; the conv stem and augmentation were tried after it and
+    # did no better (its model card).
+    vision_stem: str = "patch"   # "patch" (ViT patches, 64 image tokens) or "conv" (a CNN, 49)
+    shift_px: int = 0            # image augmentation: random shift up to this many pixels
+    brightness: float = 0.0      # image augmentation: brightness factor 1 +- this
     init_from: str = ""          # a twin checkpoint that starts the run: its decoder and tokenizer,
                                  # and its vision tower where the shapes match
 

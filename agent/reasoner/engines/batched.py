@@ -10,7 +10,8 @@ a batch of rows costs nearly as many times one row. This engine keeps a fixed KV
     step    one forward of the n rows' newest tokens, positions per row, a length mask per row
     admit   a new request's prompt: its longest common prefix with a recently prefilled prompt
             is copied from that prompt's KV (the frame's image + instruction + previous trace,
-            which all requests of one Fast ECoT step share), the rest is prefilled alone
+            which all requests of one Fast ECoT step share), the rest but its last token is
+            prefilled alone, and the last token runs in the next step with the other rows
 
 The layers run exactly as the model defines them (its projections, norms, rotary embedding and
 MLP modules, so a quantized Linear is used as is); only the cache and the batching are ours.
@@ -68,7 +69,8 @@ class _Decoder:
     def forward(self, ids: torch.Tensor, slots: list[int], starts: list[int]) -> torch.Tensor:
         """ids [B, T]: row b's T new tokens at positions starts[b].., written to pool slot
         slots[b]; attends over each row's cache up to its own position. Returns the last
-        position's logits [B, vocab]. Slots must be 0..B-1 when B > 1 (the loop's layout)."""
+        position's logits [B, vocab]. Slots 0..B-1 (the loop's layout) attend over a view of
+        the pool; other slots over a gathered copy."""
         b, t = ids.shape
         x = self.lm.get_input_embeddings()(ids)
         start = torch.tensor(starts, device=self.device)
