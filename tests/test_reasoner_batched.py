@@ -81,3 +81,26 @@ def test_too_long_is_refused_and_close_fails_pending(policy):
     late = eng.submit([GenRequest((1, 2, 3), 4)])[0]
     with pytest.raises(RuntimeError, match="closed"):
         late.result(timeout=5)
+
+
+def test_a_failed_prefill_fails_its_futures_and_the_engine_goes_on(policy):
+    eng = make_engine("transformers", policy)
+    try:
+        prompts = _prompts(policy, 2)
+        real = eng._dec.forward
+
+        def broken(ids, slots, starts):
+            if ids.shape[1] > 1:
+                raise RuntimeError("prefill broke")
+            return real(ids, slots, starts)
+
+        eng._dec.forward = broken
+        futs = eng.submit([GenRequest(tuple(p), 4) for p in prompts])
+        for fut in futs:
+            with pytest.raises(RuntimeError, match="prefill broke"):
+                fut.result(timeout=10)
+        eng._dec.forward = real
+        out = eng.generate([GenRequest(tuple(prompts[0]), 4)])[0].ids
+        assert out == _reference(policy, prompts[0], 4)
+    finally:
+        eng.close()

@@ -203,7 +203,7 @@ class BatchedEngine(Engine):
                         self._step()
             except Exception as exc:  # noqa: BLE001 - every waiting future learns of it
                 log.exception("batched decode failed")
-                for row in self._rows:
+                for row in self._rows + admit:  # live, and admitted (or being admitted) now
                     if not row.fut.done():
                         row.fut.set_exception(exc)
                 self._rows.clear()
