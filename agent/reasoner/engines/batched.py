@@ -57,7 +57,7 @@ class _Decoder:
         self.n_heads = cfg.num_attention_heads
         self.n_kv = getattr(cfg, "num_key_value_heads", None) or self.n_heads
         self.head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // self.n_heads
-        self.max_rows, self.max_len = max_rows, max_len
+        self.max_rows = max_rows
         p = next(lm.parameters())
         dtype = p.dtype if p.is_floating_point() else torch.float32
         shape = (max_rows, self.n_kv, max_len, self.head_dim)
