@@ -79,9 +79,8 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         for s in steps:
             prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
                                                      add_special_tokens=False)
-            emb = model.llm.get_input_embeddings()(torch.tensor([prompt]))
-            img = model.image_embeds(preprocess(D.decode_image(s.image_jpeg).copy()))
-            embeds = torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
+            embeds = model.inputs_embeds(torch.tensor([prompt]),
+                                         preprocess(D.decode_image(s.image_jpeg).copy()))
             out = model.llm.generate(inputs_embeds=embeds, max_new_tokens=max_new_tokens,
                                      attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
                                      do_sample=False, eos_token_id=tok.eos_token_id,

@@ -131,11 +131,15 @@ class TwinPolicy(nn.Module):
         """[B, 3, 224, 224] normalised pixels -> [B, P, hidden] decoder inputs."""
         return self.projector(self.vision(pixel_values))
 
-    def forward(self, input_ids, pixel_values, attention_mask=None, labels=None):
+    def inputs_embeds(self, input_ids, pixel_values) -> torch.Tensor:
+        """The decoder's input: BOS, the image's embeddings, then the rest of `input_ids`."""
         emb = self.llm.get_input_embeddings()(input_ids)
         img = self.image_embeds(pixel_values.to(emb.dtype))
-        embeds = torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
-        n_img = img.shape[1]
+        return torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
+
+    def forward(self, input_ids, pixel_values, attention_mask=None, labels=None):
+        embeds = self.inputs_embeds(input_ids, pixel_values)
+        n_img = self.cfg.num_image_tokens
         if attention_mask is not None:
             ones = attention_mask.new_ones(attention_mask.shape[0], n_img)
             attention_mask = torch.cat([attention_mask[:, :1], ones, attention_mask[:, 1:]], dim=1)
