@@ -157,3 +157,34 @@ def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="--hidden/--layers"):
         run(_args(tiny_data, tmp_path / "bad", steps=1, hidden=128,
                   init_from=str(tmp_path / "src" / "export")))
+
+
+def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
+    from agent.training.data import patch_labels, visible_boxes
+    trace = ecot.format_trace([(ecot.TASK, "put the red cube in the bowl"),
+                               (ecot.VISIBLE, "a bowl [96, 96, 200, 200], a red cube [130, 130, "
+                                              "140, 140], a pen [0, 0, 10, 10]")])
+    assert [n for n, _ in visible_boxes(trace)] == ["a bowl", "a red cube", "a pen"]
+    labels = patch_labels(trace, {"a bowl": 1, "a red cube": 2}, grid=8).reshape(8, 8)
+    # 32 px cells of the 256 px frame: the bowl spans cells 3..6, the cube sits in cell 4 only.
+    assert labels[4, 4] == 2 and (labels == 2).sum() == 1
+    assert (labels == 1).sum() == 16 - 1 and labels[3:7, 3:7].min() >= 1
+    assert labels[0, 0] == 0                 # "a pen" is not a class: left out
+    assert patch_labels(ecot.format_trace([(ecot.TASK, "x")]), {"a bowl": 1}, 8).sum() == 0
+
+
+def test_box_loss_is_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
+    from agent.training.cli import run
+    from agent.training.report import read_log
+    box = dict(box_weight=0.5)
+    assert run(_args(tiny_data, tmp_path / "a", steps=6, **box)) == 0
+    log = read_log(tmp_path / "a" / "log.jsonl")
+    rows = [r for r in log if "loss" in r]
+    assert all(r["box_loss"] > 0 and 0 <= r["box_acc"] <= 1 for r in rows)
+    assert any("val_box_acc" in r for r in log)
+    assert run(_args(tiny_data, tmp_path / "b", steps=6, stop_after=3, **box)) == 0
+    assert run(_args(tiny_data, tmp_path / "b", steps=6, resume=True, **box)) == 0
+    resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
+    assert [r["box_loss"] for r in resumed] == pytest.approx([r["box_loss"] for r in rows], abs=1e-4)
+    with pytest.raises(ValueError, match="shift_px"):
+        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, **box))

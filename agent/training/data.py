@@ -10,6 +10,11 @@ cover the trace and the action, never the prompt. Every label carries a group: t
 content it belongs to (the next tag's id, which ends a step at run time, counts to the step it
 ends), or ACTION for the 7 action ids and EOS.
 
+With box supervision on (`box_classes`), every example also carries the patch labels of its own
+image (`patch_labels`): per image token, the object whose VISIBLE OBJECTS box covers it (the
+smallest where boxes overlap), 0 for none; the training loop's auxiliary head reads them off
+the vision tower's tokens, so that the tower has to say where each object is.
+
 A "stale" example (probability `stale_prob`) pairs the current image and action with the trace
 of an earlier step of the same episode and labels only the action: what the Fast ECoT modes ask
 of the model (the action conditioned on reasoning from the previous step).
@@ -31,6 +36,7 @@ IGNORE = -100
 GROUPS: tuple[str, ...] = tuple(t for t in ecot.BRIDGE_ORDER)  # ACTION last
 GROUP_INDEX = {t: i for i, t in enumerate(GROUPS)}
 IMAGE_KEY = "observation.images.front_224"
+BOX_IMAGE_PX = 256  # the VISIBLE OBJECTS boxes' pixel frame (sim_twin/annotate.py)
 
 
 @dataclass
@@ -79,6 +85,32 @@ def tokenizer_texts(episodes: list[list[Step]]) -> list[str]:
     texts = {s.reasoning for ep in episodes for s in ep}
     texts |= {ecot.prompt_text(s.instruction) for ep in episodes for s in ep[:1]}
     return sorted(texts)
+
+
+def visible_boxes(reasoning: str) -> list[tuple[str, tuple[int, int, int, int]]]:
+    text = dict(ecot.parse_trace(reasoning).steps).get(ecot.VISIBLE, "")
+    return ecot.parse_boxes(text)
+
+
+def object_names(episodes: list[list[Step]]) -> list[str]:
+    """Every object name of the episodes' VISIBLE OBJECTS, sorted: the box classes (1..n; 0 is
+    no object)."""
+    return sorted({name for ep in episodes for s in ep for name, _ in visible_boxes(s.reasoning)})
+
+
+def patch_labels(reasoning: str, classes: dict[str, int], grid: int) -> np.ndarray:
+    """[grid * grid] int64, row-major like the image tokens: the class of the smallest box that
+    overlaps each patch (every visible object owns at least one patch), 0 elsewhere; names
+    outside `classes` are left out."""
+    out = np.zeros((grid, grid), np.int64)
+    cell = BOX_IMAGE_PX / grid
+    boxes = [(n, b) for n, b in visible_boxes(reasoning) if n in classes]
+    for name, (x1, y1, x2, y2) in sorted(boxes, key=lambda nb: -(nb[1][2] - nb[1][0]) *
+                                          (nb[1][3] - nb[1][1])):  # largest first, smallest wins
+        c1, c2 = int(min(x1, x2) // cell), int(min(max(x1, x2) // cell, grid - 1))
+        r1, r2 = int(min(y1, y2) // cell), int(min(max(y1, y2) // cell, grid - 1))
+        out[max(r1, 0):r2 + 1, max(c1, 0):c2 + 1] = classes[name]
+    return out.reshape(-1)
 
 
 class Encoder:
@@ -140,11 +172,13 @@ class Batcher:
 
     def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
-                 brightness: float = 0.0):
+                 brightness: float = 0.0, box_classes: dict[str, int] | None = None,
+                 box_grid: int = 0):
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
         self.shift_px, self.brightness = shift_px, brightness
+        self.box_classes, self.box_grid = box_classes, box_grid
         self.rng = np.random.default_rng(seed)
 
     def state(self) -> dict:
@@ -165,7 +199,7 @@ class Batcher:
         augment = None
         if self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
-        return collate(self.enc, items, augment)
+        return collate(self.enc, items, augment, self.box_classes, self.box_grid)
 
 
 def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
@@ -184,9 +218,11 @@ def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
     return np.ascontiguousarray(out)
 
 
-def collate(enc: Encoder, items, augment=None):
+def collate(enc: Encoder, items, augment=None, box_classes: dict[str, int] | None = None,
+            box_grid: int = 0):
     """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
-    through `augment`, uint8 HxWx3 -> same, when given)."""
+    through `augment`, uint8 HxWx3 -> same, when given), and with `box_classes` the
+    patch_labels [B, box_grid**2] of each example's own image."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
@@ -203,5 +239,9 @@ def collate(enc: Encoder, items, augment=None):
         mask[b, :len(i)] = 1
     augment = augment or (lambda img: img.copy())
     pixels = torch.cat([preprocess(augment(decode_image(step.image_jpeg))) for step, _ in items])
-    return {"input_ids": ids, "attention_mask": mask, "labels": labels, "groups": groups,
-            "pixel_values": pixels}
+    batch = {"input_ids": ids, "attention_mask": mask, "labels": labels, "groups": groups,
+             "pixel_values": pixels}
+    if box_classes:
+        batch["patch_labels"] = torch.from_numpy(np.stack(
+            [patch_labels(step.reasoning, box_classes, box_grid) for step, _ in items]))
+    return batch
