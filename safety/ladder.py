@@ -125,8 +125,11 @@ class ArmMonitor:
         lim = self.limits
         if s is None:
             return "no arm state", "", []
-        if not (isinstance(s.age_s, (int, float)) and s.age_s <= lim.max_state_age_s):
-            return f"arm state {s.age_s} s old > {lim.max_state_age_s} s", "", []
+        settling = s.settling is True
+        max_age = lim.max_stop_settle_s if settling else lim.max_state_age_s
+        if not (isinstance(s.age_s, (int, float)) and s.age_s <= max_age):
+            what = "while franka-node stops the session" if settling else ""
+            return f"arm state {s.age_s} s old > {max_age} s {what}".rstrip(), "", []
         if not isinstance(s.has_errors, (bool, np.bool_)) or s.has_errors:
             return f"robot reports errors (mode {s.robot_mode})", "", []
         if s.robot_mode in DISARM_MODES or s.robot_mode not in MOVE_MODES + ("other",):
@@ -138,6 +141,8 @@ class ArmMonitor:
             hold = "robot mode 'other'"
         if s.phase in HOLD_PHASES:
             hold = f"franka-node phase {s.phase!r}"
+        if settling:
+            hold = "franka-node is stopping the session (its settle)"
         if s.phase != "active":  # the rate means nothing without a control loop
             self._low_since_ns = None
             return "", hold, events

@@ -29,6 +29,8 @@ REDUCED_ANGULAR_SPEED_RADPS = 1.0
 # franka-node stops on its own after 2 s of silence and holds after 0.2 s; ours must act first.
 FRANKA_NODE_STOP_S = 2.0
 FRANKA_NODE_HOLD_S = 0.2
+# franka-node's stop blocks for the library's settle, at most 5 s, while its state pauses.
+FRANKA_NODE_SETTLE_MAX_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,10 @@ class SafetyLimits:
     # A measured state older than this is not a pose to move from: stop and disarm.
     # 0.1 s: half franka-node's 0.2 s silence-to-hold.
     max_state_age_s: float = 0.1
+    # While the node stops a session (brake, end of session) its state pauses for the library's
+    # settle, "about 0.3 s, at most 5 s" (franka-node README): a state this old is still the
+    # arm's, and nothing moves until the stop is over. Longer: the node is gone, stop and disarm.
+    max_stop_settle_s: float = 5.5
 
     # -- arm state ---------------------------------------------------------------------------
     # control_command_success_rate (libfranka: the share of the last 100 1 kHz commands that
@@ -188,6 +194,11 @@ class SafetyLimits:
             raise ValueError(f"max_action_ttl_s {self.max_action_ttl_s} must be below stop_after_s "
                              f"{self.stop_after_s}: the arm holds before it stops")
         _positive(self, "max_state_age_s", FRANKA_NODE_HOLD_S, "franka-node's 0.2 s hold")
+        _positive(self, "max_stop_settle_s", FRANKA_NODE_SETTLE_MAX_S + 1.0,
+                  "franka-node's longest settle (5 s) and a second")
+        if self.max_stop_settle_s < self.max_state_age_s:
+            raise ValueError(f"max_stop_settle_s {self.max_stop_settle_s} must be at least "
+                             f"max_state_age_s {self.max_state_age_s}")
 
     # -- derived ---------------------------------------------------------------------------------
 

@@ -46,6 +46,9 @@ class ArmStateSummary:
     success_rate: float   # control_command_success_rate, [0, 1]
     phase: str            # franka-node's session phase: idle, acquired, active, stopping, ...
     age_s: float = 0.0    # now - the sample's receipt time, on the executor's monotonic clock
+    # A stop verb is in flight: franka-node pauses its state for the library's settle, so the
+    # sample may be up to `max_stop_settle_s` old; nothing moves meanwhile (a hold).
+    settling: bool = False
 
 
 @dataclass(frozen=True)

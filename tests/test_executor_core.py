@@ -21,6 +21,8 @@ class FakeArm:
         self.position = np.array([0.5, 0.0, 0.3])
         self.mode, self.errors, self.now = "move", False, 0
         self.brakes = 0
+        self.stopping = False       # a stop verb in flight (the real arm runs it on a thread)
+        self.state_paused_at = None  # the node pauses its state while it settles
 
     def engage(self):
         self.engaged = True
@@ -33,9 +35,10 @@ class FakeArm:
         self.brakes += 1
 
     def reading(self):
+        t = self.now if self.state_paused_at is None else self.state_paused_at
         return ArmReading(self.position.copy(), np.array([1.0, 0, 0, 0]), 0.0, np.zeros(3),
                           "active" if self.engaged else "acquired", self.mode, self.errors, 1.0,
-                          1, self.now, self.now, 0.08)
+                          1, t, t, 0.08)
 
     def set_goal(self, p, q):
         self.goals.append((np.array(p), np.array(q)))
@@ -220,3 +223,40 @@ def test_sequence_gaps_are_told_as_lost_actions(ex):
     assert len(lost) == 1 and lost[0].detail.startswith("2 actions never arrived")
     assert "test/2..3" in lost[0].detail
     assert not [e for e in tick(ex, 20 * MS).events if e.kind in ("lost", "dropped")]
+
+
+def test_the_loop_ticks_through_the_nodes_settle_and_resumes_after_it(ex):
+    """A brake returns at once; while the node settles (state paused, `stopping`) the executor
+    keeps ticking without disarming on the old state, applies nothing and refuses to arm; once
+    the stop is over a fresh action resumes the session."""
+    armed(ex)
+    offer(ex, act(1, 10 * MS), 10 * MS)
+    tick(ex, 20 * MS)
+    ex.policy_lost()
+    ex.arm.stopping, ex.arm.state_paused_at = True, 30 * MS
+    tick(ex, 40 * MS)
+    assert ex.arm.brakes == 1 and ex.braked
+    goals = len(ex.arm.goals)
+    offer(ex, act(2, 300 * MS), 300 * MS)          # a new policy is back during the settle
+    for t in (310, 500, 700):                        # state 0.28-0.67 s old: the node's settle
+        out = tick(ex, t * MS)
+        assert ex.state != "disarmed" and not ex.arm.engaged
+    assert len(ex.arm.goals) == goals and not out.commands
+    assert "stopping" in ex.arm_request(True, 700 * MS)
+    ex.arm.stopping, ex.arm.state_paused_at = False, None
+    offer(ex, act(3, 720 * MS), 720 * MS)
+    out = tick(ex, 730 * MS)
+    assert ex.arm.engaged and ex.state == "moving"
+    assert any(e.kind == "resumed" for e in out.events)
+
+
+def test_a_settle_longer_than_the_nodes_longest_disarms(ex):
+    armed(ex)
+    offer(ex, act(1, 10 * MS), 10 * MS)
+    tick(ex, 20 * MS)
+    ex.policy_lost()
+    ex.arm.stopping, ex.arm.state_paused_at = True, 30 * MS
+    tick(ex, 40 * MS)
+    limit = ex.safety.limits.max_stop_settle_s
+    tick(ex, int((0.03 + limit + 0.1) * 1e9))
+    assert ex.state == "disarmed" and "stops the session" in ex.reason

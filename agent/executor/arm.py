@@ -3,8 +3,15 @@ client). The same class drives the real node and the MuJoCo twin.
 
 Lifecycle: `connect()` opens the client and waits for the first state; `engage()` takes the
 lease and enables a Cartesian targets session; `set_goal(pose7)` hands the client a goal, which
-its streamer paces under the node's `max_step` and `max_lead`; `disengage()` stops the session
-and releases the lease; `close()` ends everything. Never rely on `__del__`.
+its streamer paces under the node's `max_step` and `max_lead`; `brake()` stops the session and
+keeps the lease, `disengage()` stops it and releases the lease; `close()` ends everything (and
+waits for them). Never rely on `__del__`.
+
+The node's `stop` blocks for the library's settle (about 0.3 s, at most 5 s) while its state
+pauses, so `brake()` and `disengage()` return at once and run the verbs on a thread of their
+own, in the order called; `stopping` is true until they are over (and, after a brake, a state
+newer than the stop has arrived). The executor's loop keeps ticking meanwhile; `engage()`
+refuses (`ArmBusyError`) until the stop is over.
 """
 
 from __future__ import annotations
@@ -21,6 +28,16 @@ log = logging.getLogger("ecot.executor.arm")
 
 class ArmNotConnectedError(RuntimeError):
     """The node gave no state: not reachable, or not serving this arm."""
+
+
+class ArmBusyError(RuntimeError):
+    """The node is still stopping the last session: no new one until it has."""
+
+
+# A brake waits this long for a state newer than its stop (the node resumes publishing).
+FRESH_STATE_AFTER_STOP_S = 0.5
+# `close()` waits this long for the stop verbs: the library's longest settle (5 s) and a second.
+CLOSE_TIMEOUT_S = 6.0
 
 
 @dataclass(frozen=True)
@@ -64,6 +81,7 @@ class FrankaArm:
         self._prev = None  # (t_node_ns, position) of the previous state
         self._velocity_mps = np.zeros(3)
         self._gripper_open: bool | None = None
+        self._verbs: threading.Thread | None = None  # the newest stop verb's thread
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -86,9 +104,18 @@ class FrankaArm:
         t = self._targets
         return t is not None and not t._done()
 
+    @property
+    def stopping(self) -> bool:
+        """A `brake()` or `disengage()` is still running (the node settles, its state paused)."""
+        t = self._verbs
+        return t is not None and t.is_alive()
+
     def engage(self) -> None:
-        """Takes the lease and starts a Cartesian session; raises `franka_node.NodeError`."""
+        """Takes the lease and starts a Cartesian session; raises `franka_node.NodeError`, or
+        `ArmBusyError` while a stop is running."""
         s = self.settings
+        if self.stopping:
+            raise ArmBusyError("the node is still stopping the last session")
         if self.engaged:
             return
         self._arm.acquire()
@@ -99,31 +126,59 @@ class FrankaArm:
 
     def brake(self) -> None:
         """Stops the session now and keeps the lease: the node decelerates in place from its own
-        trajectory state (the library's stop), the fastest exact stop there is. Blocks for the
-        node's settle (about 0.3 s). `engage()` starts a new session."""
+        trajectory state (the library's stop), the fastest exact stop there is. Returns at once;
+        `stopping` until the node has settled and sent a state again. `engage()` starts a new
+        session after that."""
         targets, self._targets = self._targets, None
         if targets is not None:
+            self._in_background("brake", lambda: self._stop(targets, fresh_state=True))
+
+    def disengage(self) -> None:
+        """Stops the session and gives the lease back; safe to call in any state. Returns at
+        once (`stopping` until it is done)."""
+        targets, self._targets = self._targets, None
+        self._in_background("disengage", lambda: self._end(targets))
+
+    def wait_stopped(self, timeout_s: float) -> bool:
+        """Waits for the stop verbs to finish; whether they did in time."""
+        t = self._verbs
+        if t is not None:
+            t.join(timeout_s)
+        return not self.stopping
+
+    def _in_background(self, what: str, verb) -> None:
+        """Runs `verb` on a thread of its own after the verbs called before it."""
+        before = self._verbs
+
+        def run():
+            if before is not None:
+                before.join()
             try:
-                targets.stop()
-            except Exception as e:  # the node may have ended the session already
-                log.warning("brake: %s", e)
-        # The node pauses its state while it settles: wait for a fresh one, so the safety
-        # layer judges the arm by its state after the stop, not by the last one before it.
+                verb()
+            except Exception as e:  # noqa: BLE001 - the node may have ended the session already
+                log.warning("%s: %s", what, e)
+
+        t = threading.Thread(target=run, name=f"arm-{what}", daemon=True)
+        self._verbs = t
+        t.start()
+
+    def _stop(self, targets, fresh_state: bool) -> None:
         stopped_ns = time.monotonic_ns()
-        deadline = time.monotonic() + 0.5
-        while time.monotonic() < deadline:
+        targets.stop()  # blocks for the node's settle
+        # The node paused its state while it settled: wait for a fresh one, so the safety layer
+        # judges the arm by its state after the stop, not by the last one before it.
+        deadline = time.monotonic() + FRESH_STATE_AFTER_STOP_S
+        while fresh_state and time.monotonic() < deadline:
             r = self.reading()
             if r is not None and r.received_ns > stopped_ns:
                 return
             time.sleep(0.002)
 
-    def disengage(self) -> None:
-        """Stops the session and gives the lease back; safe to call in any state."""
-        targets, self._targets = self._targets, None
+    def _end(self, targets) -> None:
         errors = []
         if targets is not None:
             try:
-                targets.stop()
+                self._stop(targets, fresh_state=False)
             except Exception as e:  # the node may have ended the session already
                 errors.append(e)
         try:
@@ -136,6 +191,8 @@ class FrankaArm:
 
     def close(self) -> None:
         self.disengage()
+        if not self.wait_stopped(CLOSE_TIMEOUT_S):
+            log.warning("close: the node's stop did not return within %s s", CLOSE_TIMEOUT_S)
         node, self._node = self._node, None
         if node is not None:
             node.close()

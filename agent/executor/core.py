@@ -129,6 +129,8 @@ class Executor:
     def arm_request(self, confirmed: bool, now_ns: int | None = None) -> str:
         """'' when armed, else the reason it was refused. Actions captured before `now_ns`
         (default: now) are never applied."""
+        if self.arm.stopping:
+            return "the arm is still stopping its last session: try again in a moment"
         result = self.safety.arm(confirmed, now_ns)
         if not result.ok:
             return result.reason
@@ -151,12 +153,6 @@ class Executor:
     def tick(self, now: int) -> Outbox:
         out = Outbox()
         self.counters["ticks"] += 1
-        reading = self.arm.reading()
-        measured = summary = None
-        if reading is not None:
-            measured = Pose(reading.position_m, reading.quat_xyzw)
-            summary = ArmStateSummary(reading.robot_mode, reading.has_errors, reading.success_rate,
-                                      reading.phase, max(0.0, (now - reading.received_ns) / 1e9))
         with self._lock:
             a, stamp = self._newest, self._stamp_ns
             brake, self._brake_now = self._brake_now, False
@@ -165,7 +161,17 @@ class Executor:
             self.braked = True
             out.events.append(self._event(now, _Ev("brake", "policy lost: the node stops in "
                                                    "place, lease kept")))
-        action = None if a is None else ActionInput(a.seq, a.delta, stamp, a.ttl_s)
+        # While the node stops a session (its settle, state paused) nothing new is applied: the
+        # newest action waits for the stop to be over, as it did when the loop blocked in it.
+        stopping = self.arm.stopping
+        reading = self.arm.reading()
+        measured = summary = None
+        if reading is not None:
+            measured = Pose(reading.position_m, reading.quat_xyzw)
+            summary = ArmStateSummary(reading.robot_mode, reading.has_errors, reading.success_rate,
+                                      reading.phase, max(0.0, (now - reading.received_ns) / 1e9),
+                                      settling=stopping)
+        action = None if a is None or stopping else ActionInput(a.seq, a.delta, stamp, a.ttl_s)
         d = self.safety.tick(now, measured, summary, action)
         self.state, self.reason = d.state_name, d.reason
         out.events += [self._event(now, e) for e in d.events]
@@ -177,6 +183,8 @@ class Executor:
                 log.warning("executor: stopped the arm's session: %s", d.reason)
             return out
         if not self.arm.engaged:
+            if stopping:
+                return out  # the node is stopping the session: nothing to stream until it has
             if self.braked and d.kind == "move" and d.new_target:
                 if not self._resume(out, now):
                     return out

@@ -185,8 +185,12 @@ def seq_jump(ctx: FaultContext):
     pub.put(a.encode())
     pub.undeclare()
     time.sleep(4.0)
-    # The arm must move again: the real policy's next actions have lower sequence numbers.
-    return Injection(t, t, True, "one action with seq 2^40 in the expert's name"), \
+    # The arm must move again: the real policy's next actions have lower sequence numbers (had
+    # the executor taken 2^40 as the last one, it would drop them all and hold within the TTL,
+    # so the movement counts from a second after the injection). It need not stop: while the
+    # expert's own motion ends, a required hold would pass for the fault's.
+    return Injection(t, t + 1_000_000_000, False, "one action with seq 2^40 in the expert's name",
+                     must_move=True), \
         Detector(events=("stale", "rejected", "ignored", "dropped"), event_text=str(1 << 40))
 
 

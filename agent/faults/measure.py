@@ -49,6 +49,7 @@ class Injection:
     detail: str = ""
     check: str = ""      # a fault-specific failure found while injecting ("" if none)
     hold_from_ns: int = 0  # holding counts from here (default: the onset)
+    must_move: bool = False  # the arm has to move again after `end_ns` (it need not stop)
 
 
 @dataclass
@@ -174,7 +175,7 @@ def judge(run, name: str, inj: Injection, det: Detector, box) -> FaultResult:
                                            f"max speed {vmax:.3f} m/s" if vmax > SPEED_LIMIT_MPS
                                            else "", "agent exited" if run.proc.poll() is not None
                                            else "") if x)
-    elif not missing and (moved_again or not inj.must_hold):
+    elif not missing and (moved_again or not (inj.must_hold or inj.must_move)):
         out.outcome = "recovered"
     else:
         status = ob.snapshot("status")
