@@ -225,16 +225,21 @@ def test_sequence_gaps_are_told_as_lost_actions(ex):
     assert not [e for e in tick(ex, 20 * MS).events if e.kind in ("lost", "dropped")]
 
 
-def test_the_loop_ticks_through_the_nodes_settle_and_resumes_after_it(ex):
-    """A brake returns at once; while the node settles (state paused, `stopping`) the executor
-    keeps ticking without disarming on the old state, applies nothing and refuses to arm; once
-    the stop is over a fresh action resumes the session."""
+def braking(ex):
+    """Moving, then the policy is lost: the brake's stop is in flight from 30 ms (state paused)."""
     armed(ex)
     offer(ex, act(1, 10 * MS), 10 * MS)
     tick(ex, 20 * MS)
     ex.policy_lost()
     ex.arm.stopping, ex.arm.state_paused_at = True, 30 * MS
     tick(ex, 40 * MS)
+
+
+def test_the_loop_ticks_through_the_nodes_settle_and_resumes_after_it(ex):
+    """A brake returns at once; while the node settles (state paused, `stopping`) the executor
+    keeps ticking without disarming on the old state, applies nothing and refuses to arm; once
+    the stop is over a fresh action resumes the session."""
+    braking(ex)
     assert ex.arm.brakes == 1 and ex.braked
     goals = len(ex.arm.goals)
     offer(ex, act(2, 300 * MS), 300 * MS)          # a new policy is back during the settle
@@ -251,12 +256,7 @@ def test_the_loop_ticks_through_the_nodes_settle_and_resumes_after_it(ex):
 
 
 def test_a_settle_longer_than_the_nodes_longest_disarms(ex):
-    armed(ex)
-    offer(ex, act(1, 10 * MS), 10 * MS)
-    tick(ex, 20 * MS)
-    ex.policy_lost()
-    ex.arm.stopping, ex.arm.state_paused_at = True, 30 * MS
-    tick(ex, 40 * MS)
+    braking(ex)
     limit = ex.safety.limits.max_stop_settle_s
     tick(ex, int((0.03 + limit + 0.1) * 1e9))
     assert ex.state == "disarmed" and "stops the session" in ex.reason
