@@ -232,3 +232,26 @@ def test_a_future_stamp_does_not_block_later_actions():
     s.tick(20 * MS, HOME, OK, ActionInput(1, [0.0] * 7, 900 * MS, 0.5))
     d = s.tick(40 * MS, HOME, OK, act(2, 30))
     assert d.kind == "move" and d.action_seq == 2
+
+
+def test_a_settling_state_may_be_old_but_moves_nothing_and_a_longer_pause_disarms():
+    """While franka-node stops a session its state pauses: up to max_stop_settle_s that is the
+    arm's state (a hold, no motion, still armed); past it, or without `settling`, a stop."""
+    s = armed_safety()
+    old = ArmStateSummary("move", False, 1.0, "active", age_s=1.5, settling=True)
+    d = s.tick(10 * MS, HOME, old, act(1, 10))
+    assert d.armed and d.kind == "hold" and d.action_seq == -1   # the action is not applied
+    assert armed_safety().tick(10 * MS, HOME, OK, act(1, 10)).kind == "move"  # (it would be)
+    gone = ArmStateSummary("move", False, 1.0, "active", age_s=LIM.max_stop_settle_s + 0.1,
+                           settling=True)
+    d = s.tick(20 * MS, HOME, gone)
+    assert d.kind == "stop" and not d.armed and "while franka-node stops" in d.reason
+    s = armed_safety()
+    d = s.tick(10 * MS, HOME, ArmStateSummary("move", False, 1.0, "active", age_s=1.5))
+    assert d.kind == "stop" and not d.armed
+
+
+@pytest.mark.parametrize("bad", [0.05, 7.0, float("nan")])
+def test_max_stop_settle_s_is_checked(bad):
+    with pytest.raises(ValueError, match="max_stop_settle_s"):
+        SafetyLimits(max_stop_settle_s=bad)
