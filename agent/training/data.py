@@ -100,8 +100,8 @@ def object_names(episodes: list[list[Step]]) -> list[str]:
 
 def patch_labels(reasoning: str, classes: dict[str, int], grid: int) -> np.ndarray:
     """[grid * grid] int64, row-major like the image tokens: the class of the smallest box that
-    overlaps each patch (every visible object owns at least one patch), 0 elsewhere; names
-    outside `classes` are left out."""
+    overlaps each patch (a box marks every patch it touches, so even a 10 px cube has one), 0
+    elsewhere; names outside `classes` are left out."""
     out = np.zeros((grid, grid), np.int64)
     cell = BOX_IMAGE_PX / grid
     boxes = [(n, b) for n, b in visible_boxes(reasoning) if n in classes]
