@@ -57,8 +57,9 @@ def test_action_flood_stays_within_limits(tmp_path):
     r = run_fault("action_flood", tmp_path)
     _safe(r)
     if r.outcome == "stopped" and "workers not healthy" in r.detail:
-        # Seen once in 13 runs (CI, session 4): the flood congests the links and a worker's
-        # liveliness lease expires, so it is not back by the end of the observation.
+        # Product issue 3's other symptom: the flood congests the links and a worker's liveliness
+        # lease expires, so it is not back by the end of the observation. (One CI run of 13
+        # this session ended `stopped` with its detail unprinted; any other reason still fails.)
         pytest.xfail(f"product issue 3 (docs/faults.md): under the flood a worker's liveliness "
                      f"lease expired: {r.detail}")
     assert r.outcome == "recovered", f"{r.outcome}: {r.detail} {r.row()}"
