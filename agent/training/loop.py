@@ -154,9 +154,9 @@ class Trainer:
         self.box_names = D.object_names(episodes)
         if not self.box_names:
             raise ValueError("box_weight > 0, but no VISIBLE OBJECTS box in the demonstrations")
-        self.box_grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
         classes = {n: i + 1 for i, n in enumerate(self.box_names)}
-        self.batcher.box_classes, self.batcher.box_grid = classes, self.box_grid
+        self.batcher.box_classes = classes
+        self.batcher.box_grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
         self.box_head = torch.nn.Linear(self.model_cfg.vision_width, len(classes) + 1)
         self.model.vision.register_forward_hook(
             lambda _m, _i, out: self._vision_out.__setitem__("tokens", out))
