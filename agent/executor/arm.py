@@ -131,7 +131,7 @@ class FrankaArm:
         session after that."""
         targets, self._targets = self._targets, None
         if targets is not None:
-            self._in_background("brake", lambda: self._stop(targets, fresh_state=True))
+            self._in_background("brake", lambda: self._stop_and_wait_state(targets))
 
     def disengage(self) -> None:
         """Stops the session and gives the lease back; safe to call in any state. Returns at
@@ -162,13 +162,13 @@ class FrankaArm:
         self._verbs = t
         t.start()
 
-    def _stop(self, targets, fresh_state: bool) -> None:
+    def _stop_and_wait_state(self, targets) -> None:
         stopped_ns = time.monotonic_ns()
         targets.stop()  # blocks for the node's settle
         # The node paused its state while it settled: wait for a fresh one, so the safety layer
         # judges the arm by its state after the stop, not by the last one before it.
         deadline = time.monotonic() + FRESH_STATE_AFTER_STOP_S
-        while fresh_state and time.monotonic() < deadline:
+        while time.monotonic() < deadline:
             r = self.reading()
             if r is not None and r.received_ns > stopped_ns:
                 return
@@ -178,7 +178,7 @@ class FrankaArm:
         errors = []
         if targets is not None:
             try:
-                self._stop(targets, fresh_state=False)
+                targets.stop()
             except Exception as e:  # the node may have ended the session already
                 errors.append(e)
         try:

@@ -88,8 +88,7 @@ def tokenizer_texts(episodes: list[list[Step]]) -> list[str]:
 
 
 def visible_boxes(reasoning: str) -> list[tuple[str, tuple[int, int, int, int]]]:
-    text = dict(ecot.parse_trace(reasoning).steps).get(ecot.VISIBLE, "")
-    return ecot.parse_boxes(text)
+    return ecot.parse_boxes(ecot.parse_trace(reasoning).get(ecot.VISIBLE))
 
 
 def object_names(episodes: list[list[Step]]) -> list[str]:
