@@ -234,12 +234,17 @@ class EpisodeConfig:
     count: int = 1
     # An episode that has not succeeded by then ends as a failure.
     max_duration_s: float = 60.0
+    # ... or after this many policy actions (0: no step limit), as LIBERO bounds an episode in
+    # steps: a slow policy then gets as many moves as a fast one (its episode takes longer).
+    max_steps: int = 0
     # The instruction; empty: the twin task's own.
     instruction: str = ""
 
     def __post_init__(self):
         require(self.count >= 1, "episodes.count", "must be at least 1")
         require(self.max_duration_s > 0, "episodes.max_duration_s", "must be positive")
+        require(isinstance(self.max_steps, int) and self.max_steps >= 0, "episodes.max_steps",
+                "must be a whole number >= 0 (0: no step limit)")
 
 
 @dataclass(frozen=True)

@@ -159,13 +159,21 @@ class Labeler:
         return [f"Move to the {o}", f"Grasp the {o}", f"Move the {o} over the {p}",
                 f"Place the {o} on the {p}"]
 
-    def label(self, records: list[StepRecord]) -> list[str]:
+    def label(self, records: list[StepRecord], planned_path: bool = False) -> list[str]:
+        """`planned_path`: GRIPPER POSITION's next points are where the expert's labels lead
+        from this step's TCP (for relabelled policy rollouts, whose executed path is not the
+        expert's), instead of the TCP's recorded positions at the next steps."""
         labels = np.array([r.label for r in records], float)
         pixels = self.camera.project(np.array([r.tcp_m for r in records]))
         out = []
         for t, r in enumerate(records):
             idx = [min(t + k, len(records) - 1) for k in range(GRIPPER_POINTS)]
-            points = [int(round(float(v))) for i in idx for v in np.clip(pixels[i], 0, LABEL_PX - 1)]
+            if planned_path:
+                path = r.tcp_m + np.cumsum([np.zeros(3)] + [labels[i, :3] for i in idx[:-1]], 0)
+                px = self.camera.project(path)
+            else:
+                px = pixels[idx]
+            points = [int(round(float(v))) for p in px for v in np.clip(p, 0, LABEL_PX - 1)]
             move = describe_move(move_vector(labels, t))
             out.append(ecot.format_trace(self._steps(r, move, points)))
         return out

@@ -59,9 +59,17 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
 
 
 class _Worker:
-    """Per-process state: the model, a renderer, the camera settings."""
+    """Per-process state: the model, a renderer, the camera settings; the policy when the
+    recording relabels policy rollouts."""
 
-    def __init__(self, width: int, height: int, jpeg_quality: int, physics_hz: int):
+    def __init__(self, width: int, height: int, jpeg_quality: int, physics_hz: int,
+                 policy=None):
+        from .relabel import load_reasoner
+        self.policy, self.reasoner = policy, None
+        if policy is not None:  # before the GL context (relabel.load_reasoner)
+            import torch
+            torch.set_num_threads(1)  # the workers are the parallelism
+            self.reasoner = load_reasoner(policy)
         from .camera import Offscreen
         from .scene import CAMERA_NAME, build_model
         self.width, self.height, self.quality = width, height, jpeg_quality
@@ -72,13 +80,13 @@ class _Worker:
 _W: _Worker | None = None
 
 
-def _init(width: int, height: int, jpeg_quality: int, physics_hz: int) -> None:
+def _init(width: int, height: int, jpeg_quality: int, physics_hz: int, policy=None) -> None:
     global _W
     # One rasteriser thread per worker: the workers are the parallelism (before GL loads).
     os.environ.setdefault("LP_NUM_THREADS", "1")
     from .serve import choose_gl
     choose_gl()
-    _W = _Worker(width, height, jpeg_quality, physics_hz)
+    _W = _Worker(width, height, jpeg_quality, physics_hz, policy)
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
@@ -96,9 +104,10 @@ def _image_stats(frames: np.ndarray) -> dict:
 
 
 def record_job(job: RecordJob) -> tuple[RecordJob, EpisodeData | None, dict]:
-    """One demonstration (retrying failed seeds), or None; and its timing."""
+    """One demonstration (retrying failed seeds), or None; and its timing. A relabelled policy
+    rollout is kept whether it succeeds or not (its labels are the expert's either way)."""
     started, cpu = time.perf_counter(), time.process_time()
-    for k in range(RETRIES + 1):
+    for k in range(1 if _W.policy is not None else RETRIES + 1):
         ep = _record(job, job.seed + 100000 * k)
         if ep is not None:
             break
@@ -120,10 +129,19 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     expert = Expert()
     jpegs, jpegs224, frames224, states, labels, executed, records, phases = ([] for _ in range(8))
 
+    rendered: dict[int, tuple[bytes, np.ndarray]] = {}
+
+    def frame(step):
+        if step not in rendered:
+            rendered.clear()
+            rgb, _ = w.offscreen.render(sim.data, depth=False)
+            blob = _jpeg(rgb, w.quality)
+            rendered[step] = blob, to_rgb224("jpeg", blob, w.width, w.height)
+        return rendered[step][1]
+
     def observe(step, state, label, action):
-        rgb, _ = w.offscreen.render(sim.data, depth=False)
-        blob = _jpeg(rgb, w.quality)
-        small = to_rgb224("jpeg", blob, w.width, w.height)
+        frame(step)
+        blob, small = rendered[step]
         jpegs.append(blob)
         frames224.append(small)
         jpegs224.append(_jpeg(small, JPEG_224_QUALITY))
@@ -134,22 +152,31 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         records.append(StepRecord(np.asarray(state.ee_pose[:3]), dict(state.objects),
                                   np.asarray(label, float), expert.phase, expert.stage))
 
-    result = run_episode(sim, expert, max_sim_s=40.0 * len(task.stages),
-                         params=StreamParams(policy_hz=POLICY_HZ),
-                         noise=NoiseParams() if job.noise else None, observer=observe)
-    if not result.success or not records:
+    actor = None
+    if w.policy is not None:
+        from .relabel import PolicyActor
+        actor = PolicyActor(w.reasoner, w.policy, task.instruction, seed, frame)
+    limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
+    result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
+                         noise=NoiseParams() if job.noise and actor is None else None,
+                         observer=observe, actor=actor)
+    if not records or (actor is None and not result.success):
         return None
     ep = sim.episode
     camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
-    reasoning = Labeler(ep, camera, task.extra.get("target", "")).label(records)
+    reasoning = Labeler(ep, camera, task.extra.get("target", "")).label(
+        records, planned_path=actor is not None)
     f224 = np.stack(frames224)
     return EpisodeData(
         task=job.task, instruction=task.instruction, seed=seed, images_jpeg=jpegs,
         images_224_jpeg=jpegs224, state=np.stack(states), action=np.stack(labels),
         action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
         image_stats={IMAGE_224_KEY: _image_stats(f224)},
-        extra={"suite": job.suite, "noise": job.noise, "attempts": result.attempts,
-               "perturbed_steps": result.perturbed_steps})
+        extra={"suite": job.suite, "noise": job.noise and actor is None, "attempts": result.attempts,
+               "perturbed_steps": result.perturbed_steps,
+               **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
+                   "policy_steps": actor.policy_steps, "success": result.success}
+                  if actor is not None else {})})
 
 
 def _proprio(state) -> np.ndarray:
@@ -166,8 +193,10 @@ def _proprio(state) -> np.ndarray:
 def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,
            height: int = 480, jpeg_quality: int = 90, noise_fraction: float = 0.3,
            seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
-           physics_hz: int = PHYSICS_HZ) -> dict:
-    """Records (or resumes recording) the dataset at `out`; returns the throughput report."""
+           physics_hz: int = PHYSICS_HZ, policy=None) -> dict:
+    """Records (or resumes recording) the dataset at `out`; returns the throughput report.
+    `policy` (a `relabel.PolicySpec`): the episodes are that policy's rollouts, relabelled by the
+    expert (DAgger), instead of the expert's demonstrations."""
     from .tasks import get_task
     jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
@@ -175,7 +204,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     todo = jobs[writer.next_index:]
     bar = _progress(len(jobs), writer.next_index, progress)
     started, frames, skipped, cpu_s = time.perf_counter(), 0, [], 0.0
-    args = (width, height, jpeg_quality, physics_hz)
+    args = (width, height, jpeg_quality, physics_hz, policy)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
         pool = ctx.Pool(workers, initializer=_init, initargs=args)
@@ -221,6 +250,12 @@ def _progress(total: int, initial: int, enabled: bool):
                 desc="recording")
 
 
+def policy_spec(args):
+    from .relabel import PolicySpec
+    return (PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s)
+            if args.policy else None)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_twin.record")
     parser.add_argument("--suite", default="all")
@@ -232,13 +267,15 @@ def main(argv=None) -> int:
     parser.add_argument("--physics-hz", type=int, default=PHYSICS_HZ)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
+    from agent.commands.twin_cmd import add_policy_arguments
+    add_policy_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from .serve import choose_gl
     choose_gl()
     report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
                     noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
-                    physics_hz=args.physics_hz)
+                    physics_hz=args.physics_hz, policy=policy_spec(args))
     print(json.dumps(report))
     return 0
 

@@ -77,11 +77,13 @@ class Rollout:
 
 def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
                 params: StreamParams = StreamParams(), noise: NoiseParams | None = None,
-                observer=None) -> Rollout:
+                observer=None, actor=None) -> Rollout:
     """Runs one episode from the sim's current layout until success or `max_sim_s`.
 
     `observer(step, state, label, executed)` is called at every policy step, before the action
-    is applied (the recorder renders the frame there); not at the final, successful state."""
+    is applied (the recorder renders the frame there); not at the final, successful state.
+    `actor(step, state, label)`: the action to execute instead of the expert's label (a policy
+    being relabelled by the expert, DAgger-style); the label is still the expert's."""
     expert.reset()
     perturb = Perturber(noise, sim.seed) if noise is not None else None
     perturbed = 0
@@ -100,7 +102,10 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
                 return Rollout(True, tick // ticks_per_action, sim.data.time - t0, refused,
                                expert.attempts, perturbed)
             label = expert.act(state)
-            action = perturb(expert.phase, label) if perturb is not None else label
+            if actor is not None:
+                action = actor(tick // ticks_per_action, state, label)  # `label` if the expert acts
+            else:
+                action = perturb(expert.phase, label) if perturb is not None else label
             perturbed += int(action is not label)
             if observer is not None:
                 observer(tick // ticks_per_action, state, label, action)

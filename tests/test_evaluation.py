@@ -33,10 +33,24 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
     assert a.safety.max_action_ttl_s == 1.2 and a.safety.stop_after_s == 1.6
     assert a.policy.action_ttl_s == 1.2 and a.policy.kind == "reasoner" and a.policy.mode == "ecot"
     assert a.episodes.count == 2 and a.twin.task == "twin-object/cube_bowl"
+    assert a.episodes.max_steps == 150 and a.episodes.max_duration_s == 300.0
+    long = load_config(write_job_config(Job("ecot", "twin-long", "twin-long/x", 1, 0), s,
+                                        tmp_path / "long"))
+    assert long.episodes.max_steps == 300  # two stages
     assert a.bus.anchor != b.bus.anchor and a.arm.endpoint != b.arm.endpoint and a.robot != b.robot
     with pytest.raises(Exception):  # the safety layer's own checks still apply
         write_job_config(Job("ecot", "s", "twin-object/cube_bowl", 1, 0),
                          EvalSettings(action_ttl_s=1.5, stop_after_s=2.5), tmp_path / "c")
+
+
+def test_suite_stages_match_the_twins_registry():
+    """The evaluation's per-stage step budget knows the twin's multi-stage suites (the agent does
+    not import sim_twin, so the table is its own)."""
+    from agent.evaluation.plan import SUITE_STAGES
+    from sim_twin.suites import SUITES
+    for name, suite in SUITES.items():
+        stages = {len(t.stages) for t in suite.tasks}
+        assert stages == {SUITE_STAGES.get(name, 1)}, name
 
 
 def _result(mode, suite, successes, ms, group="table1"):
@@ -111,7 +125,8 @@ def test_one_episode_through_the_full_agent(tmp_path):
                ECOT_CACHE_DIR=str(tmp_path / "cache"))
     out = subprocess.run(
         [sys.executable, "-m", "agent.evaluation", "--suites", "twin-object", "--modes",
-         "fast-async", "--episodes", "1", "--checkpoint", "tiny", "--max-duration-s", "8",
+         "fast-async", "--episodes", "1", "--checkpoint", "tiny", "--max-steps", "6",
+         "--max-duration-s", "40",
          "--af-data", str(demos), "--af-episodes", "1", "--af-window", "1", "--af-modes", "ecot",
          "--report", str(tmp_path / "report"), "--json"],
         capture_output=True, text=True, timeout=280, cwd=ROOT, env=env)
@@ -123,3 +138,8 @@ def test_one_episode_through_the_full_agent(tmp_path):
     assert summary["faithfulness"]["ecot"]["n"] == 1
     assert (tmp_path / "report" / "REPORT.md").exists()
     assert "max_action_ttl_s 1.5 s (default 0.5)" in out.stderr
+    # The budget is in policy steps: the episode ends at its 6th action, not at the wall cap.
+    (result,) = (tmp_path / "report" / "jobs").glob("*/result.json")
+    (episode,) = json.loads(result.read_text())["episodes"]
+    assert episode["end_reason"] == "step limit" and 6 <= episode["steps"] <= 9
+    assert episode["duration_s"] < 20

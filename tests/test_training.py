@@ -188,3 +188,39 @@ def test_box_loss_is_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
     assert [r["box_loss"] for r in resumed] == pytest.approx([r["box_loss"] for r in rows], abs=1e-4)
     with pytest.raises(ValueError, match="shift_px"):
         run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, **box))
+
+
+def test_data_spec_weights_repeat_training_episodes_only(tiny_data, tmp_path):
+    """`--data A,B*K`: B's training episodes K times, its held-out ones once; every action
+    normalised with A's statistics (B's own differ); a bad weight names the fix."""
+    import shutil
+    from agent.training.data import load_data, load_steps, parse_data_spec
+    from agent.training.loop import split_episodes
+    other = tmp_path / "other"
+    shutil.copytree(tiny_data, other)
+    stats_path = other / "dataset_statistics.json"
+    own_stats = json.loads(stats_path.read_text())
+    act = next(iter(own_stats.values()))["action"]
+    act["q99"] = [2 * v for v in act["q99"]]
+    stats_path.write_text(json.dumps(own_stats))
+    assert parse_data_spec(f"{tiny_data}, {other}*3") == [(str(tiny_data), 1), (str(other), 3)]
+    with pytest.raises(ValueError, match=r"\*2"):
+        parse_data_spec(f"{other}*two")
+    episodes, stats, weights, counts = load_data(f"{tiny_data},{other}*3")
+    assert counts == [3, 3] and weights == [1, 1, 1, 3, 3, 3] and len(episodes) == 6
+    first, first_stats = load_steps(tiny_data)
+    alone, _ = load_steps(other)
+    assert stats == first_stats
+    pairs = [(a, b, c) for ep, ref, own in zip(episodes[3:], first, alone)
+             for a, b, c in zip(ep, ref, own)]
+    assert all(np.array_equal(a.action_norm, b.action_norm) for a, b, _ in pairs)
+    assert not all(np.array_equal(a.action_norm, c.action_norm) for a, _, c in pairs)
+    train, val = split_episodes(episodes, 2, seed=0, weights=weights)
+    held = {id(ep) for ep in val}
+    assert len(val) == 2 and not held & {id(ep) for ep in train}
+    expect = sum(w for i, w in enumerate(weights) if id(episodes[i]) not in held)
+    assert len(train) == expect
+    first, *_ = load_data(str(tiny_data), counts=[2])
+    assert len(first) == 2
+    with pytest.raises(ValueError, match="same --data"):
+        load_data(str(tiny_data), counts=[2, 2])

@@ -134,3 +134,53 @@ def test_a_killed_recorder_loses_no_completed_episode(tmp_path):
     again = DatasetWriter(out, "twin_demos", 5.0, W, H, [])  # a restart resumes after them
     assert again.next_index == len(listed)
     assert not list(out.rglob("*.tmp"))
+
+
+def test_planned_path_labels_follow_the_experts_labels_not_the_executed_path():
+    """A relabelled rollout's GRIPPER POSITION: this step's TCP, then where the expert's labels
+    lead from it; a demonstration's: the TCP's recorded positions at the next steps."""
+    from sim_twin.annotate import GRIPPER_POINTS, Labeler, StepRecord
+    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
+    from sim_twin.sim import TwinSim
+    from sim_twin.tasks import get_task
+    task = get_task("twin-object/cube_bowl")
+    sim = TwinSim(build_model(500, W, H), task, 3)
+    ep = sim.episode
+    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
+    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
+    label = np.array([0.02, 0.0, -0.01, 0, 0, 0, 1.0])
+    # The executed path goes the other way from the labels (a policy that moves wrongly).
+    tcps = [np.array([0.45 - 0.02 * t, 0.0, 0.3]) for t in range(8)]
+    records = [StepRecord(tcp, objects, label, "approach", 0) for tcp in tcps]
+    labeler = Labeler(ep, cam)
+    for planned in (True, False):
+        text = labeler.label(records, planned_path=planned)[0]
+        points = np.array(ecot.parse_gripper(ecot.parse_trace(text).get(ecot.GRIPPER)))
+        expect = ([tcps[0] + k * label[:3] for k in range(GRIPPER_POINTS)] if planned
+                  else tcps[:GRIPPER_POINTS])
+        assert np.abs(points - np.round(cam.project(np.array(expect)))).max() <= 1, planned
+
+
+def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
+    """`record --policy`: the shipped twin policy drives (the expert on --expert-prob of the
+    steps), every step is labelled with the expert's action and ECoT reasoning, and the episode
+    is kept though it fails."""
+    from agent.reasoner.checkpoints import SHIPPED_TWIN
+    out = tmp_path / "relabelled"
+    cmd = [sys.executable, "-m", "sim_twin.record", "--suite", "twin-object", "--episodes", "1",
+           "--workers", "1", "--out", str(out), "--no-progress", "--width", str(W), "--height",
+           str(H), "--policy", str(SHIPPED_TWIN), "--policy-mode", "fast", "--expert-prob", "0.5",
+           "--stage-s", "3", "--seed", "7"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    assert meta["policy_mode"] == "fast" and meta["success"] is False and not meta["noise"]
+    assert meta["length"] == 15  # 3 simulated seconds at 5 Hz
+    assert 0 < meta["policy_steps"] < 15 and meta["perturbed_steps"] == meta["policy_steps"]
+    t = dataset.read_table(dataset.episode_paths(out)[0], ["action", "action.executed", "reasoning"])
+    label, executed = np.array(t["action"]), np.array(t["action.executed"])
+    differs = np.abs(label - executed).max(axis=1) > 1e-6
+    assert differs.sum() <= meta["policy_steps"] and differs.any()
+    assert set(np.unique(label[:, 6])) <= {0.0, 1.0}
+    for text in t["reasoning"]:
+        assert list(ecot.parse_trace(text).tags) == LABEL_TAGS

@@ -44,6 +44,7 @@ def add_commands(sub) -> None:
     rec.add_argument("--physics-hz", type=int, default=500,
                      help="physics rate while recording (the twin serves at 1000)")
     rec.add_argument("--no-progress", action="store_true")
+    add_policy_arguments(rec)
     rec.set_defaults(func=_record)
     st = tsub.add_parser("stats", help="per-tag update ratio and token length of a dataset's "
                                        "reasoning (the Fast ECoT paper's figure)")
@@ -59,6 +60,18 @@ def add_commands(sub) -> None:
     from ..training.cli import run as run_train
     add_train_arguments(train)
     train.set_defaults(func=run_train)
+
+
+def add_policy_arguments(parser) -> None:
+    """`twin record`'s DAgger options (sim_twin.record's own CLI takes them from here)."""
+    parser.add_argument("--policy", metavar="CKPT", default="",
+                        help="record this twin policy's rollouts relabelled by the expert "
+                             "(DAgger) instead of the expert's demonstrations")
+    parser.add_argument("--policy-mode", default="fast", help="with --policy: its scheduler")
+    parser.add_argument("--expert-prob", type=float, default=0.3,
+                        help="with --policy: the share of steps the expert's action is executed")
+    parser.add_argument("--stage-s", type=float, default=30.0,
+                        help="with --policy: the rollout's length per stage, simulated seconds")
 
 
 def _twin_module(name: str):
@@ -117,7 +130,7 @@ def _record(args) -> int:
     report = _twin_module("record").record(
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
-        physics_hz=args.physics_hz)
+        physics_hz=args.physics_hz, policy=_twin_module("record").policy_spec(args))
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "

@@ -26,7 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy.model: a checkpoint directory, `twin` or `tiny` (default: the "
                         "shipped agent/reasoner/checkpoints/twin-v1)")
     p.add_argument("--engine", default=EvalSettings.engine, choices=("transformers", "vllm"))
-    p.add_argument("--max-duration-s", type=float, default=EvalSettings.max_duration_s)
+    p.add_argument("--max-steps", type=int, default=EvalSettings.max_steps_per_stage,
+                   help="policy steps per episode and stage (twin-long: 2 stages)")
+    p.add_argument("--max-duration-s", type=float, default=EvalSettings.max_duration_s,
+                   help="wall-clock cap per episode (0: 2 s per allowed step)")
     p.add_argument("--action-ttl-s", type=float, default=EvalSettings.action_ttl_s,
                    help="policy.action_ttl_s and safety.max_action_ttl_s for every mode")
     p.add_argument("--stop-after-s", type=float, default=EvalSettings.stop_after_s,
@@ -62,6 +65,7 @@ def run(args) -> int:
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else \
         (lambda *a: print(*a, flush=True))
     s = EvalSettings(checkpoint=args.checkpoint, engine=args.engine, episodes=args.episodes,
+                     max_steps_per_stage=args.max_steps,
                      max_duration_s=args.max_duration_s, seed=args.seed,
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
                      logger=not args.no_logger)

@@ -10,11 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-from .plan import ROOT, EvalSettings, Job, write_job_config
+from .plan import ROOT, EvalSettings, Job, max_duration_s, write_job_config
 
 
 def job_timeout_s(job: Job, s: EvalSettings) -> float:
-    return 120.0 + job.episodes * (s.max_duration_s + 20.0)
+    return 120.0 + job.episodes * (max_duration_s(job.suite, s) + 20.0)
 
 
 def run_jobs(jobs: list[Job], s: EvalSettings, work_dir: Path, parallel: int = 1,

@@ -17,6 +17,9 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 MAIN_SUITES: tuple[str, ...] = ("twin-spatial", "twin-object", "twin-goal", "twin-long")
 OOD_SUITE = "twin-ood"
+# Stages per task where a suite's tasks have more than one (sim_twin/suites.py; the agent does
+# not import sim_twin, and a test checks the two agree): the step budget is per stage.
+SUITE_STAGES: dict[str, int] = {"twin-long": 2}
 # The paper's Table 1 rows, in its order, plus fast-exact (beyond the paper).
 TABLE1_MODES: tuple[str, ...] = ("ecot", "ecot-5step", "ecot-async", "ecot-quant", "fast",
                                  "fast-async", "fast-exact")
@@ -38,7 +41,12 @@ class EvalSettings:
     checkpoint: str = "twin"        # policy.model: a checkpoint directory, `twin` or `tiny`
     engine: str = "transformers"
     episodes: int = 3               # per suite, spread over its tasks (episode i: task i mod n)
-    max_duration_s: float = 60.0    # per episode
+    # An episode's budget is in policy steps, as LIBERO's: a slow mode gets as many moves as a
+    # fast one. 150 a stage: the demonstrations take 65-70 steps a stage (91 at most).
+    max_steps_per_stage: int = 150
+    # The wall-clock cap per episode on top (0: 2 s per allowed step, what plain ECoT needs on
+    # 2 busy cores with room to spare).
+    max_duration_s: float = 0.0
     seed: int = 0                   # seed of a task's first episode (training seeds start at 1000)
     # The safety ladder for the evaluation: plain ECoT on a CPU takes longer per step than the
     # default 0.5 s action TTL; every mode gets the same values, and the report prints them.
@@ -94,10 +102,19 @@ def make_jobs(registry: dict, suites: list[str], modes: list[str], s: EvalSettin
     return jobs
 
 
+def max_steps(suite: str, s: EvalSettings) -> int:
+    return s.max_steps_per_stage * SUITE_STAGES.get(suite, 1)
+
+
+def max_duration_s(suite: str, s: EvalSettings) -> float:
+    return s.max_duration_s or 2.0 * max_steps(suite, s)
+
+
 def estimate_s(jobs: list[Job], s: EvalSettings, parallel: int) -> tuple[float, float]:
     """(typical, worst) wall seconds: startup per job + episodes (typical: half the limit)."""
-    typical = sum(STARTUP_S + j.episodes * (0.5 * s.max_duration_s + BETWEEN_S) for j in jobs)
-    worst = sum(STARTUP_S + j.episodes * (s.max_duration_s + BETWEEN_S) for j in jobs)
+    typical = sum(STARTUP_S + j.episodes * (0.5 * max_duration_s(j.suite, s) + BETWEEN_S)
+                  for j in jobs)
+    worst = sum(STARTUP_S + j.episodes * (max_duration_s(j.suite, s) + BETWEEN_S) for j in jobs)
     return typical / parallel, worst / parallel
 
 
@@ -122,7 +139,8 @@ def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
     cfg.setdefault("executor", {})["arm_on_start"] = True
     cfg["logger"] = dict(cfg.get("logger", {}), dir=str(job_dir / "runs"), enabled=s.logger)
     cfg["episodes"] = dict(cfg.get("episodes", {}), count=job.episodes,
-                           max_duration_s=s.max_duration_s)
+                           max_duration_s=max_duration_s(job.suite, s),
+                           max_steps=max_steps(job.suite, s))
     job_dir.mkdir(parents=True, exist_ok=True)
     path = job_dir / "config.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))

@@ -2,7 +2,7 @@
 
 Sequence: reset the twin (sim) → `EpisodeEvent(start)` → arm (sim: the supervisor is the
 operator; real: a person runs `ecot-agent arm`) → `Instruction` → wait for success, the time
-limit or a stop → disarm → `EpisodeEvent(end)`.
+or step limit, or a stop → disarm → `EpisodeEvent(end)`.
 """
 
 from __future__ import annotations
@@ -23,6 +23,9 @@ from ..config import AgentConfig
 log = logging.getLogger("ecot.supervisor")
 
 REARM_EVERY_S = 1.0
+# After the step limit's last action, the time it gets to take effect before the episode ends,
+# on top of one policy period (its motion): its success still counts.
+STEP_LIMIT_GRACE_S = 0.15
 ARM_RETRY_S = 3.0  # how long the sim supervisor keeps asking the executor to arm
 
 
@@ -186,8 +189,9 @@ class EpisodeRunner:
             time.sleep(0.2)
 
     def _wait_episode(self, t0: float, rearmed: int) -> tuple[str, int]:
-        limit = self.cfg.episodes.max_duration_s
-        last_arm = time.monotonic()
+        limit, max_steps = self.cfg.episodes.max_duration_s, self.cfg.episodes.max_steps
+        grace_s = STEP_LIMIT_GRACE_S + 1.0 / self.cfg.policy.rate_hz
+        last_arm, t_last_step = time.monotonic(), None
         while not self.stopping.is_set():
             now = time.monotonic()
             with self._lock:
@@ -198,6 +202,10 @@ class EpisodeRunner:
                 return "succeeded", rearmed
             if now - t0 > limit:
                 return "timed out", rearmed
+            if max_steps and steps >= max_steps:
+                t_last_step = now if t_last_step is None else t_last_step
+                if now - t_last_step > grace_s:
+                    return "step limit", rearmed
             if (self.cfg.executor.arm_on_start and state in ("stopped", "disarmed")
                     and now - last_arm > REARM_EVERY_S and self.health.alive("policy")
                     and self.health.alive("executor")):

@@ -14,7 +14,10 @@ from .loop import TrainConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="demonstrations directory (ecot-agent twin record)")
+    p.add_argument("--data", required=True,
+                   help="demonstrations directory (ecot-agent twin record), or a comma list "
+                        "DIR,DIR2*K: DIR2's training episodes K times; actions are normalised "
+                        "with the first directory's statistics")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log, export/)")
     p.add_argument("--steps", type=int, default=TrainConfig.steps, help="total optimiser steps")
     p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
@@ -85,7 +88,7 @@ def _append(path: Path, row: dict) -> None:
 
 def run(args) -> int:
     from tqdm import tqdm
-    from .data import load_steps
+    from .data import load_data
     from .loop import Trainer, by_tag
     from .report import plot_loss
     cfg = config_from_args(args)
@@ -96,13 +99,19 @@ def run(args) -> int:
         return 2
     out.mkdir(parents=True, exist_ok=True)
     t_load = time.monotonic()
-    episodes, stats = load_steps(cfg.data, cfg.max_episodes or None)
+    counts = None
     if args.resume and (out / "episodes.json").exists():  # the same episodes as the first start
-        n = json.loads((out / "episodes.json").read_text())["n_episodes"]
-        episodes = episodes[:n]
-    (out / "episodes.json").write_text(json.dumps({"n_episodes": len(episodes)}))
+        saved = json.loads((out / "episodes.json").read_text())
+        counts = saved.get("per_directory", [saved["n_episodes"]])
+    try:
+        episodes, stats, weights, counts = load_data(cfg.data, cfg.max_episodes or None, counts)
+    except ValueError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    (out / "episodes.json").write_text(json.dumps({"n_episodes": len(episodes),
+                                                   "per_directory": counts}))
     tok = _tokenizer(out, episodes, args.resume, cfg.init_from)
-    trainer = Trainer(cfg, episodes, stats, tok)
+    trainer = Trainer(cfg, episodes, stats, tok, weights=weights)
     resumed = args.resume and trainer.load_state()
     log_path = out / "log.jsonl"
     if not resumed:

@@ -56,13 +56,52 @@ def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
     return np.where(mask, scaled, action).astype(np.float32)
 
 
+def parse_data_spec(spec: str) -> list[tuple[str, int]]:
+    """`--data`: `DIR` or a comma list `DIR,DIR2*3`: (directory, weight) pairs; a weight K
+    repeats that directory's training episodes K times (its held-out ones are not repeated)."""
+    out = []
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        path, _, weight = part.partition("*")
+        if weight and not (weight.isdigit() and int(weight) >= 1):
+            raise ValueError(f"--data {spec!r}: the weight of {path!r} must be a whole number "
+                             f">= 1, e.g. {path}*2")
+        out.append((path, int(weight or 1)))
+    if not out:
+        raise ValueError("--data: name at least one demonstrations directory")
+    return out
+
+
+def load_data(spec: str, max_episodes: int | None = None, counts: list[int] | None = None):
+    """(episodes, statistics, weights, per-directory counts) of a `--data` spec. Every action is
+    normalised with the FIRST directory's dataset_statistics.json (the checkpoint's: a run that
+    starts from a checkpoint must keep its action bins). `max_episodes` caps each directory;
+    `counts` (a resumed run's) takes exactly that many of each, as its first start did."""
+    parts = parse_data_spec(spec)
+    if counts is not None and len(counts) != len(parts):
+        raise ValueError(f"--data names {len(parts)} directories; the run was started with "
+                         f"{len(counts)}: resume with the same --data")
+    stats = json.loads((Path(parts[0][0]) / "dataset_statistics.json").read_text())
+    episodes, weights, taken = [], [], []
+    for i, (path, weight) in enumerate(parts):
+        eps, _ = load_steps(path, counts[i] if counts is not None else max_episodes, stats=stats)
+        episodes += eps
+        weights += [weight] * len(eps)
+        taken.append(len(eps))
+    return episodes, stats, weights, taken
+
+
 def load_steps(root: str | Path, max_episodes: int | None = None,
-               indices: list[int] | None = None) -> tuple[list[list[Step]], dict]:
+               indices: list[int] | None = None, stats: dict | None = None
+               ) -> tuple[list[list[Step]], dict]:
     """Every complete episode's steps (images kept as JPEG bytes) and dataset_statistics.json;
-    `indices`: only those episodes (negative: from the end)."""
+    `indices`: only those episodes (negative: from the end); `stats`: normalise with these
+    statistics instead of the directory's own."""
     import pyarrow.parquet as pq
     root = Path(root)
-    stats = json.loads((root / "dataset_statistics.json").read_text())
+    if stats is None:
+        stats = json.loads((root / "dataset_statistics.json").read_text())
     act_stats = next(iter(stats.values()))["action"]
     paths = sorted(root.glob("data/chunk-*/episode_*.parquet"))
     paths = [paths[i] for i in indices if -len(paths) <= i < len(paths)] if indices else \

@@ -27,7 +27,8 @@ from . import data as D
 
 @dataclass(frozen=True)
 class TrainConfig:
-    data: str                    # the demonstrations directory (LeRobot v2.1 layout)
+    data: str                    # the demonstrations directory (LeRobot v2.1 layout), or a comma
+                                 # list `DIR,DIR2*K` (data.parse_data_spec)
     out: str                     # the run directory
     steps: int = 3000            # total optimiser steps (a resumed run continues up to this)
     batch_size: int = 16         # sequences per step
@@ -66,11 +67,13 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * frac))
 
 
-def split_episodes(episodes, n_val: int, seed: int):
-    """A seeded hold-out of whole episodes (never the only ones)."""
+def split_episodes(episodes, n_val: int, seed: int, weights=None):
+    """A seeded hold-out of whole episodes (never the only ones). `weights`: how many times
+    each training episode is repeated (a held-out one appears once)."""
     n_val = min(n_val, max(0, len(episodes) - 1))
     val_idx = set(np.random.default_rng(seed + 7).choice(len(episodes), n_val, replace=False).tolist())
-    train = [ep for i, ep in enumerate(episodes) if i not in val_idx]
+    weights = weights or [1] * len(episodes)
+    train = [ep for i, ep in enumerate(episodes) if i not in val_idx for _ in range(weights[i])]
     val = [ep for i, ep in enumerate(episodes) if i in val_idx]
     return train, val
 
@@ -109,7 +112,8 @@ def by_tag(sums, counts) -> dict:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, episodes, stats: dict, tokenizer, log=print):
+    def __init__(self, cfg: TrainConfig, episodes, stats: dict, tokenizer, log=print,
+                 weights=None):
         import torch
         from agent.reasoner.models.twin import TwinConfig, TwinPolicy
         self.cfg, self.stats, self.tok, self.log = cfg, stats, tokenizer, log
@@ -117,7 +121,7 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         random.seed(cfg.seed)
-        train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed)
+        train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed, weights)
         self.enc = D.Encoder(tokenizer)
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
                                  cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness)

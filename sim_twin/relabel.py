@@ -1,0 +1,59 @@
+"""Policy rollouts relabelled by the expert (DAgger): the recorder's actor when it records with
+`--policy CKPT`.
+
+At each policy step the twin policy (the reasoner, in process, on the frame the recorder has just
+rendered) chooses the executed action, except with probability `expert_prob`, when the expert's
+own label is executed (DAgger's beta: it keeps an episode from sitting in one wrong state for its
+whole length). The label written is always the expert's, for the state the policy reached, so the
+dataset shows the corrections from the states the policy itself gets into: the states plain
+demonstrations never visit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    checkpoint: str
+    mode: str = "fast"        # a scheduler of agent.reasoner.schedulers
+    expert_prob: float = 0.3  # DAgger's beta, per step
+    # The rollout's length per stage, simulated seconds: the demonstrations take 13-14 s (65-70
+    # steps) a stage; a policy not done by 30 s is stuck, and its labels only repeat.
+    stage_s: float = 30.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.expert_prob <= 1.0:
+            raise ValueError(f"--expert-prob {self.expert_prob}: must be within 0..1")
+        if self.stage_s <= 0:
+            raise ValueError(f"--stage-s {self.stage_s}: must be positive")
+
+
+def load_reasoner(spec: PolicySpec):
+    """The reasoner on the transformers engine. Load it before the renderer's GL context exists:
+    torch's import of triton crashes once an EGL context is up."""
+    from agent.reasoner.runtime import ReasonerSpec, build_reasoner
+    return build_reasoner(ReasonerSpec(model=spec.checkpoint, engine="transformers",
+                                       mode=spec.mode))
+
+
+class PolicyActor:
+    """`actor(step, state, label)` for `rollout.run_episode`: one episode's policy actions.
+    `frame()` renders the step's 224x224 policy image (the recorder's own `observe` reuses it)."""
+
+    def __init__(self, reasoner, spec: PolicySpec, instruction: str, seed: int, frame):
+        self.reasoner, self.spec, self.instruction, self.frame = reasoner, spec, instruction, frame
+        self.rng = np.random.default_rng(seed + 15485863)
+        self.policy_steps = 0
+        reasoner.reset()
+
+    def __call__(self, step: int, state, label) -> np.ndarray:
+        image = self.frame(step)  # rendered whoever acts: the recorder writes every frame
+        if self.rng.random() < self.spec.expert_prob:
+            return label
+        delta, _ = self.reasoner.decide(image, self.instruction, step)
+        self.policy_steps += 1
+        return np.asarray(delta, float)
