@@ -203,7 +203,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
     todo = jobs[writer.next_index:]
     bar = _progress(len(jobs), writer.next_index, progress)
-    started, frames, skipped, cpu_s = time.perf_counter(), 0, [], 0.0
+    started, frames, skipped, cpu_s, solved = time.perf_counter(), 0, [], 0.0, []
     args = (width, height, jpeg_quality, physics_hz, policy)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
@@ -222,6 +222,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
                 continue
             writer.write(ep)
             frames += len(ep.action)
+            solved.append(bool(ep.extra.get("success", True)))
             bar.update(1)
     finally:
         bar.close()
@@ -241,7 +242,11 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             "cpu_s_per_demo": round(cpu_s / max(1, done), 2),
             "projected_500_demos_free_cores_min": round(
                 500 * cpu_s / max(1, done) / max(1, min(workers, len(todo))) / 60, 1),
-            "bytes": sum(p.stat().st_size for p in writer.root.rglob("*") if p.is_file())}
+            "bytes": sum(p.stat().st_size for p in writer.root.rglob("*") if p.is_file()),
+            # A policy's rollouts: the share it solved (in process, synchronous at 5 Hz; the
+            # expert acting on --expert-prob of the steps).
+            **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4)}
+               if policy is not None else {})}
 
 
 def _progress(total: int, initial: int, enabled: bool):

@@ -140,6 +140,9 @@ def _record(args) -> int:
           f"{report['bytes'] / 1e6:.1f} MB")
     if report["skipped"]:
         print(f"skipped (the expert failed every retry): {', '.join(report['skipped'])}")
+    if "policy_success_rate" in report:
+        print(f"the policy's rollouts solved {report['policy_success_rate']:.0%} of these episodes "
+              f"(the expert acting on {args.expert_prob:.0%} of the steps)")
     return 0
 
 
