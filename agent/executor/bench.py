@@ -79,6 +79,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--policy", choices=("auto", "reasoner", "expert"), default="auto",
                         help="auto: the reasoner (tiny model) if it starts, else the expert")
     parser.add_argument("--keep", default="", help="keep the run under this directory")
+    parser.add_argument("--camera-encoding", choices=("jpeg", "rgb8"), default="",
+                        help="camera.encoding for the run (default: configs/sim.yaml's)")
 
 
 def _pct(values, q) -> float:
@@ -190,8 +192,9 @@ def run(args) -> int:
     from ..faults.rig import make_config
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ecot-exbench-"))
     kind, why = args.policy, ""
+    camera = {"encoding": args.camera_encoding} if args.camera_encoding else {}
     path = make_config(base, policy={"kind": "reasoner", "model": "tiny"},
-                       episodes={"count": 1, "max_duration_s": args.duration})
+                       episodes={"count": 1, "max_duration_s": args.duration}, camera=camera)
     if kind == "auto":
         why = reasoner_works(path)
         kind = "reasoner" if not why else "expert"
