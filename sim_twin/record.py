@@ -21,6 +21,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -256,9 +257,17 @@ def _progress(total: int, initial: int, enabled: bool):
 
 
 def policy_spec(args):
+    """The `--policy` options as a `relabel.PolicySpec` (None without --policy); ValueError
+    names the option to fix."""
+    from agent.reasoner.schedulers import SCHEDULERS
     from .relabel import PolicySpec
-    return (PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s)
-            if args.policy else None)
+    if not args.policy:
+        return None
+    if not (Path(args.policy) / "config.json").is_file():
+        raise ValueError(f"--policy {args.policy}: not a checkpoint directory (no config.json)")
+    if args.policy_mode not in SCHEDULERS:
+        raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
+    return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s)
 
 
 def main(argv=None) -> int:
@@ -276,11 +285,15 @@ def main(argv=None) -> int:
     add_policy_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        policy = policy_spec(args)
+    except ValueError as e:
+        parser.error(str(e))
     from .serve import choose_gl
     choose_gl()
     report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
                     noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
-                    physics_hz=args.physics_hz, policy=policy_spec(args))
+                    physics_hz=args.physics_hz, policy=policy)
     print(json.dumps(report))
     return 0
 

@@ -61,6 +61,35 @@ def test_batched_rows_match_uncached_greedy(policy, engine):
     assert all(r.cached_tokens >= shared for r in together[1:])
 
 
+def test_a_priority_row_decodes_alone_and_nothing_changes_but_the_order(policy):
+    """fast-async's action: while a priority request is live, each decode step runs its row
+    alone (the others wait in their slots); every row still gets its uncached greedy tokens."""
+    from dataclasses import replace
+    eng = make_engine("transformers", policy)
+    steps = []  # (decode step's slots, a priority row live then)
+    inner = eng._dec.forward
+
+    def forward(ids, slots, starts):
+        if ids.shape[1] == 1:
+            steps.append((list(slots), any(r.req.priority for r in eng._rows)))
+        return inner(ids, slots, starts)
+
+    eng._dec.forward = forward
+    try:
+        prompts = _prompts(policy, 3)
+        reqs = [GenRequest(tuple(prompts[0]), 30), GenRequest(tuple(prompts[1]), 30),
+                replace(GenRequest(tuple(prompts[2]), 8), priority=True)]
+        out = [f.result(timeout=120) for f in eng.submit(reqs)]
+    finally:
+        eng.close()
+    for req, res in zip(reqs, out):
+        assert res.ids == _reference(policy, req.prompt_ids, req.max_new_tokens)
+    with_priority = [s for s, live in steps if live]
+    assert len(with_priority) == 8 and all(len(s) == 1 for s in with_priority)
+    assert out[2].t_done_ns < min(out[0].t_done_ns, out[1].t_done_ns)
+    assert any(len(s) == 2 for s, live in steps if not live)  # then the two others, together
+
+
 def test_stop_ids_end_a_row_and_are_included(policy, engine):
     prompt = tuple(_prompts(policy, 1)[0])
     free = engine.generate([GenRequest(prompt, 30)])[0].ids

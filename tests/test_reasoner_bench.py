@@ -39,3 +39,19 @@ def test_frames_from_a_directory(tmp_path):
     frames = load_frames(str(tmp_path), 5)
     assert len(frames) == 5 and frames[0].shape == (224, 224, 3)
     assert (frames[2] == frames[0]).all()
+
+
+def test_bench_paces_steps_and_counts_fast_async_refreshes(tmp_path_factory, capsys):
+    """--rate-hz: steps start on the worker's schedule; fast-async reports how often its
+    background refresh completed."""
+    ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    args = p.parse_args(["--model", str(ckpt), "--modes", "fast-async", "--steps", "3",
+                         "--warmup", "1", "--rounds", "1", "--rate-hz", "2", "--json"])
+    assert bench.run(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["rate_hz"] == 2.0
+    r = report["modes"]["fast-async"]
+    assert 0.0 <= r["refreshes_per_step"] <= 1.0
+    assert "refreshes_per_step" not in report["modes"]["ecot"]

@@ -185,3 +185,15 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     assert set(np.unique(label[:, 6])) <= {0.0, 1.0}
     for text in t["reasoning"]:
         assert list(ecot.parse_trace(text).tags) == LABEL_TAGS
+
+
+def test_bad_policy_options_name_the_option(tmp_path):
+    from agent.reasoner.checkpoints import SHIPPED_TWIN
+    base = [sys.executable, "-m", "sim_twin.record", "--suite", "twin-goal", "--episodes", "1",
+            "--out", str(tmp_path / "x"), "--no-progress"]
+    for extra, words in ((["--policy", str(tmp_path)], "not a checkpoint directory"),
+                         (["--policy", str(SHIPPED_TWIN), "--policy-mode", "slow"], "--policy-mode"),
+                         (["--policy", str(SHIPPED_TWIN), "--expert-prob", "1.5"], "--expert-prob")):
+        done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and words in done.stderr, done.stderr[-500:]
+    assert not (tmp_path / "x").exists()

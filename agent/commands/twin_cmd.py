@@ -126,11 +126,15 @@ def _eval_expert(args) -> int:
 
 def _record(args) -> int:
     _known_suite(args.suite)
+    try:
+        policy = _twin_module("record").policy_spec(args)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
     _twin_module("serve").choose_gl()
     report = _twin_module("record").record(
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
-        physics_hz=args.physics_hz, policy=_twin_module("record").policy_spec(args))
+        physics_hz=args.physics_hz, policy=policy)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "

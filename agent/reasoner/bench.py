@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--duration-s", type=float, default=0.0,
                    help="soak: run the last mode this long and report RSS growth")
+    p.add_argument("--rate-hz", type=float, default=0.0,
+                   help="start steps at most this often, as the worker's policy.rate_hz paces "
+                        "them (0: back to back)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
@@ -58,15 +61,23 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_mode(sched, frames, warmup: int) -> list:
-    """One episode over `frames`: the decisions (the first `warmup` are not timed)."""
+def run_mode(sched, frames, warmup: int, rate_hz: float = 0.0) -> list:
+    """One episode over `frames`: the decisions (the first `warmup` are not timed). `rate_hz`
+    > 0: a step starts at most that often, on a fixed schedule, as the reasoning worker paces
+    them (a step longer than the period starts the next one at once); 0: back to back."""
     from .schedulers import Observation
     decisions = []
     sched.reset()
+    period_ns, next_ns = int(1e9 / rate_hz) if rate_hz > 0 else 0, time.monotonic_ns()
     for t, f in enumerate(frames):
+        if period_ns:
+            time.sleep(max(0, next_ns - time.monotonic_ns()) / 1e9)
+            next_ns = max(next_ns + period_ns, time.monotonic_ns())
         cpu0 = time.process_time_ns()
         d = sched.step(Observation(f, INSTRUCTION, t))
         d.extra["cpu_ms"] = (time.process_time_ns() - cpu0) / 1e6
+        if hasattr(sched, "refreshes"):  # fast-async: background refreshes completed so far
+            d.extra["refreshes_done"] = sched.refreshes
         decisions.append(d)
     if hasattr(sched, "drain"):
         sched.drain()
@@ -83,7 +94,17 @@ def summarize(episodes: list[list], warmup: int) -> dict:
             "tokens_generated": float(np.mean([d.tokens_generated for d in timed])),
             "tokens_processed": float(np.mean([d.tokens_processed for d in timed])),
             "cache_hit_tokens": float(np.mean([d.cache_hit_tokens for d in timed])),
+            **_refresh_rate(episodes, warmup),
             "_decisions": episodes[0]}
+
+
+def _refresh_rate(episodes: list[list], warmup: int) -> dict:
+    """fast-async: background reasoning refreshes completed per timed step (1/k: the trace
+    the action reads is renewed every k steps; 0 would be a starved refresh)."""
+    done = [ep[-1].extra["refreshes_done"] - ep[warmup - 1].extra["refreshes_done"]
+            for ep in episodes if warmup >= 1 and "refreshes_done" in ep[-1].extra]
+    steps = sum(len(ep) - warmup for ep in episodes)
+    return {"refreshes_per_step": sum(done) / steps} if done else {}
 
 
 def batching_contrast(policy, engine, frames, budget) -> dict:
@@ -149,7 +170,8 @@ def measure(args) -> dict:
     frames = load_frames(args.frames, args.warmup + args.steps)
     report = {"model": str(policy.ckpt_dir), "engine": args.engine,
               "load_average_start": list(os.getloadavg()), "frames": args.frames,
-              "steps": args.steps, "forced_step_lengths": forced, "modes": {}}
+              "steps": args.steps, "rate_hz": args.rate_hz, "forced_step_lengths": forced,
+              "modes": {}}
     from .schedulers import SCHEDULERS, make_scheduler
     episodes, quant = {m: [] for m in modes}, {}
     rss0 = rss_mb()
@@ -163,7 +185,7 @@ def measure(args) -> dict:
                 sched = quant[mode].scheduler
             else:
                 sched = make_scheduler(mode, engine, budget)
-            episodes[mode].append(run_mode(sched, frames, args.warmup))
+            episodes[mode].append(run_mode(sched, frames, args.warmup, args.rate_hz))
             if not SCHEDULERS[mode].quantize:
                 sched.close()
             ms = np.mean([d.latency_ms for d in episodes[mode][-1][args.warmup:]])
@@ -212,13 +234,15 @@ def soak(sched, frames, duration_s: float) -> dict:
 
 def table(report: dict) -> str:
     rows = [f"model {report['model']}  engine {report['engine']}  frames {report['frames']}  "
-            f"steps {report['steps']}  forced step lengths {report['forced_step_lengths']}  "
+            f"steps {report['steps']}  rate {report['rate_hz'] or 'back to back'}  "
+            f"forced step lengths {report['forced_step_lengths']}  "
             f"load average {report['load_average_start'][0]:.1f} -> {report['load_average_end'][0]:.1f}",
             f"{'mode':<11} {'mean ± std ms':>16} {'p50':>7} {'p95':>7} {'gen/step':>9} "
             f"{'proc/step':>10} {'hits/step':>10} {'speedup':>8} {'cpu ms':>7} {'cpu x':>6}  notes"]
     for mode, r in report["modes"].items():
         lat = r["latency_ms"]
-        note = f"identical_to_ecot={r['identical_to_ecot']}" if "identical_to_ecot" in r else ""
+        note = f"identical_to_ecot={r['identical_to_ecot']}" if "identical_to_ecot" in r else \
+            f"refreshes/step={r['refreshes_per_step']:.2f}" if "refreshes_per_step" in r else ""
         rows.append(f"{mode:<11} {lat['mean']:>8.0f} ± {lat['std']:<5.0f} {lat['p50']:>7.0f} "
                     f"{lat['p95']:>7.0f} {r['tokens_generated']:>9.0f} {r['tokens_processed']:>10.0f} "
                     f"{r['cache_hit_tokens']:>10.0f} {r['speedup_vs_ecot']:>7.2f}x "

@@ -22,6 +22,10 @@ class GenRequest:
     # Generation ends after one of these ids (the id is included in the result).
     stop_ids: tuple[int, ...] = ()
     tag: str = ""
+    # An engine that can (the batched one) decodes priority requests alone while any is live,
+    # the others waiting: fast-async's action is not slowed by the refresh that shares the
+    # engine. Outputs are the same either way; only the order of the work changes.
+    priority: bool = False
 
 
 @dataclass

@@ -227,13 +227,17 @@ class BatchedEngine(Engine):
         self._rows.append(row)
 
     def _step(self) -> None:
-        rows = self._rows
+        """One decode step of every live row; of the priority rows only, while there are any
+        (the others' slots are left as they are)."""
+        slots = [i for i, r in enumerate(self._rows) if r.req.priority] or \
+            list(range(len(self._rows)))
+        rows = [self._rows[i] for i in slots]
         ids = torch.tensor([[r.last] for r in rows], device=self._dec.device)
-        logits = self._dec.forward(ids, list(range(len(rows))), [r.length for r in rows])
+        logits = self._dec.forward(ids, slots, [r.length for r in rows])
         nxt = logits.argmax(-1).tolist()
         for r in rows:          # every row's newest token is in the cache before any row moves
             r.length += 1
-        for r, tok in zip(list(rows), nxt):
+        for r, tok in zip(rows, nxt):
             self._emit(r, tok)
 
     def _emit(self, row: _Row, tok: int) -> None:

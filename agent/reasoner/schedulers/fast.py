@@ -6,12 +6,15 @@ last. The first step of an episode (no previous trace) runs the sequential trace
 
 `fast-async`: the action request (cached reasoning R^c + ~8 tokens) is awaited alone; the N
 reasoning requests run in the background on the same engine and each updates R^c under a lock
-when it finishes. At most one refresh is in flight, so requests never pile up.
+when it finishes. At most one refresh is in flight, so requests never pile up. The action is a
+priority request: the batched engine decodes it alone, the refresh's rows waiting, so the
+refresh advances between control steps (at 5 Hz most of each period) and never slows the action.
 """
 
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 from .. import ecot
 from ..engines.base import GenRequest
@@ -19,9 +22,11 @@ from .base import Ctx, Scheduler, Steps, action_of
 from .sequential import run_action, run_steps
 
 
-def fan_out(ctx: Ctx, prev: Steps, tags) -> list:
+def fan_out(ctx: Ctx, prev: Steps, tags, priority: bool = False) -> list:
     """Submits one request per tag (each conditioned on `prev` up to it); returns the futures."""
     reqs = [ctx.request(ctx.ids_upto(prev + [(ecot.ACTION, [])], tag), tag) for tag in tags]
+    if priority:
+        reqs = [replace(r, priority=True) for r in reqs]
     return ctx.s.engine.submit(reqs)
 
 
@@ -118,7 +123,8 @@ class FastAsync(Scheduler):
             with self._lock:
                 self._cache = list(steps)
             return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
-        action_fut = fan_out(ctx, cache, [ecot.ACTION])[0]
+        # The action first: the refresh's rows wait while it decodes (on the batched engine).
+        action_fut = fan_out(ctx, cache, [ecot.ACTION], priority=True)[0]
         if not self.action_first:
             self._refresh(ctx, cache, epoch, idle)
         res = action_fut.result()  # wait for the action only
