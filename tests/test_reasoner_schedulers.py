@@ -118,6 +118,39 @@ def test_fast_async_answers_first_and_refreshes_in_background(engine):
     assert sched._cache == []
 
 
+def test_fast_async_action_has_priority_until_the_refresh_waited_too_long(engine, monkeypatch):
+    """The action is a priority request while no refresh is in flight or the one in flight is
+    young; a refresh older than REFRESH_PATIENCE_S gets to share the steps (never starved)."""
+    import agent.reasoner.schedulers.fast as fast
+    sched = make_scheduler("fast-async", engine, SHORT)
+    fs = frames(3)
+    sched.step(Observation(fs[0], INSTRUCTION, 0))  # sequential bootstrap
+    calls = []
+    submit = engine.submit
+
+    def spy(reqs):
+        calls.append(list(reqs))
+        return submit(reqs)
+
+    engine.submit = spy
+    try:
+        sched.step(Observation(fs[1], INSTRUCTION, 1))  # no refresh in flight: priority
+        assert calls[0][0].tag == ecot.ACTION and calls[0][0].priority
+        assert not any(r.priority for r in calls[1])     # the refresh it started
+        monkeypatch.setattr(fast, "REFRESH_PATIENCE_S", 0.0)
+        sched.drain()
+        with sched._lock:
+            sched._inflight = 1                           # as if a refresh were still in flight
+        sched.step(Observation(fs[2], INSTRUCTION, 2))
+        action = [c for c in calls[2:] if c[0].tag == ecot.ACTION][0][0]
+        assert not action.priority
+    finally:
+        del engine.submit
+        with sched._lock:
+            sched._inflight = 0
+    sched.reset()
+
+
 def test_static_batching_same_tokens_more_work(engine, ckpt):
     static = make_engine("transformers-static", engine.policy)
     try:

@@ -8,12 +8,14 @@ last. The first step of an episode (no previous trace) runs the sequential trace
 reasoning requests run in the background on the same engine and each updates R^c under a lock
 when it finishes. At most one refresh is in flight, so requests never pile up. The action is a
 priority request: the batched engine decodes it alone, the refresh's rows waiting, so the
-refresh advances between control steps (at 5 Hz most of each period) and never slows the action.
+refresh advances between control steps (at 5 Hz most of each period) and does not slow the
+action; a refresh in flight for over REFRESH_PATIENCE_S shares the steps again (never starved).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import replace
 
 from .. import ecot
@@ -78,6 +80,13 @@ class Fast(Scheduler):
         return action, steps, stats, {}
 
 
+# A refresh in flight longer than this stops yielding to the action (the action's rows then
+# share the engine's steps with it): steps that come back to back, with no idle time between
+# them, would otherwise starve it and the action would read one trace for ever. At 5 Hz a
+# refresh takes 0.5-0.8 s on 2 cores.
+REFRESH_PATIENCE_S = 1.0
+
+
 class FastAsync(Scheduler):
     name = "fast-async"
 
@@ -90,6 +99,7 @@ class FastAsync(Scheduler):
         self._cache: Steps = []
         self._inflight = 0
         self._epoch = 0
+        self._refresh_t0 = 0.0
         self.refreshes = 0
 
     def reset(self) -> None:
@@ -110,7 +120,7 @@ class FastAsync(Scheduler):
         if not idle:
             return
         with self._lock:
-            self._inflight = len(self.order)
+            self._inflight, self._refresh_t0 = len(self.order), time.monotonic()
         for i, fut in enumerate(fan_out(ctx, cache, self.order)):
             fut.add_done_callback(lambda f, i=i: self._update(i, ctx, epoch, f))
 
@@ -118,13 +128,15 @@ class FastAsync(Scheduler):
         stats: list = []
         with self._lock:
             cache, epoch, idle = list(self._cache), self._epoch, self._inflight == 0
+            patient = idle or time.monotonic() - self._refresh_t0 < REFRESH_PATIENCE_S
         if not cache:  # first step of an episode: the sequential trace fills R^c
             steps = run_steps(ctx, self.order, [], stats)
             with self._lock:
                 self._cache = list(steps)
             return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
-        # The action first: the refresh's rows wait while it decodes (on the batched engine).
-        action_fut = fan_out(ctx, cache, [ecot.ACTION], priority=True)[0]
+        # The action first: the refresh's rows wait while it decodes (on the batched engine),
+        # unless the refresh has waited too long already.
+        action_fut = fan_out(ctx, cache, [ecot.ACTION], priority=patient)[0]
         if not self.action_first:
             self._refresh(ctx, cache, epoch, idle)
         res = action_fut.result()  # wait for the action only
@@ -136,7 +148,6 @@ class FastAsync(Scheduler):
 
     def drain(self, timeout_s: float = 30.0) -> None:
         """Waits for the background refresh (tests, benchmarks, shutdown)."""
-        import time
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             with self._lock:
