@@ -1,5 +1,7 @@
 """Every mode on the real transformers engine (continuous batching) and a tiny random twin."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -41,6 +43,22 @@ def engine(ckpt):
     eng.close()
 
 
+@contextlib.contextmanager
+def spied(engine):
+    """The requests of every `engine.submit` call while inside, in a list per call."""
+    calls, submit = [], engine.submit
+
+    def spy(reqs):
+        calls.append(list(reqs))
+        return submit(reqs)
+
+    engine.submit = spy
+    try:
+        yield calls
+    finally:
+        del engine.submit
+
+
 def run(sched, fs, budget=SHORT):
     return [sched.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
 
@@ -76,18 +94,8 @@ def test_fast_exact_reproduces_ecot(engine, budget):
 def test_fast_is_n_plus_one_concurrent_requests(engine):
     sched = make_scheduler("fast", engine, SHORT)
     run(sched, frames(1))  # the first step has no previous trace: sequential
-    calls = []
-    submit = engine.submit
-
-    def spy(reqs):
-        calls.append(list(reqs))
-        return submit(reqs)
-
-    engine.submit = spy
-    try:
+    with spied(engine) as calls:
         d = run(sched, frames(2))[1]
-    finally:
-        del engine.submit
     fan = calls[-1]
     assert len(fan) == len(ecot.BRIDGE_ORDER)  # N + 1, in one submission
     if engine.admits_in_order:  # the ACTION prompt first: it warms the cache for the rest
@@ -125,27 +133,19 @@ def test_fast_async_action_has_priority_until_the_refresh_waited_too_long(engine
     sched = make_scheduler("fast-async", engine, SHORT)
     fs = frames(3)
     sched.step(Observation(fs[0], INSTRUCTION, 0))  # sequential bootstrap
-    calls = []
-    submit = engine.submit
-
-    def spy(reqs):
-        calls.append(list(reqs))
-        return submit(reqs)
-
-    engine.submit = spy
     try:
-        sched.step(Observation(fs[1], INSTRUCTION, 1))  # no refresh in flight: priority
-        assert calls[0][0].tag == ecot.ACTION and calls[0][0].priority
-        assert not any(r.priority for r in calls[1])     # the refresh it started
-        monkeypatch.setattr(fast, "REFRESH_PATIENCE_S", 0.0)
-        sched.drain()
-        with sched._lock:
-            sched._inflight = 1                           # as if a refresh were still in flight
-        sched.step(Observation(fs[2], INSTRUCTION, 2))
+        with spied(engine) as calls:
+            sched.step(Observation(fs[1], INSTRUCTION, 1))  # no refresh in flight: priority
+            assert calls[0][0].tag == ecot.ACTION and calls[0][0].priority
+            assert not any(r.priority for r in calls[1])     # the refresh it started
+            monkeypatch.setattr(fast, "REFRESH_PATIENCE_S", 0.0)
+            sched.drain()
+            with sched._lock:
+                sched._inflight = 1                           # as if a refresh were in flight
+            sched.step(Observation(fs[2], INSTRUCTION, 2))
         action = [c for c in calls[2:] if c[0].tag == ecot.ACTION][0][0]
         assert not action.priority
     finally:
-        del engine.submit
         with sched._lock:
             sched._inflight = 0
     sched.reset()
