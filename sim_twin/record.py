@@ -130,19 +130,18 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     expert = Expert()
     jpegs, jpegs224, frames224, states, labels, executed, records, phases = ([] for _ in range(8))
 
-    rendered: dict[int, tuple[bytes, np.ndarray]] = {}
+    last = [None, b"", None]  # the step rendered last: its camera JPEG and its 224 px image
 
-    def frame(step):
-        if step not in rendered:
-            rendered.clear()
+    def render(step) -> tuple[bytes, np.ndarray]:
+        """This step's frame, rendered once (the policy acts on it, the recorder writes it)."""
+        if last[0] != step:
             rgb, _ = w.offscreen.render(sim.data, depth=False)
             blob = _jpeg(rgb, w.quality)
-            rendered[step] = blob, to_rgb224("jpeg", blob, w.width, w.height)
-        return rendered[step][1]
+            last[:] = step, blob, to_rgb224("jpeg", blob, w.width, w.height)
+        return last[1], last[2]
 
     def observe(step, state, label, action):
-        frame(step)
-        blob, small = rendered[step]
+        blob, small = render(step)
         jpegs.append(blob)
         frames224.append(small)
         jpegs224.append(_jpeg(small, JPEG_224_QUALITY))
@@ -156,7 +155,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     actor = None
     if w.policy is not None:
         from .relabel import PolicyActor
-        actor = PolicyActor(w.reasoner, w.policy, task.instruction, seed, frame)
+        actor = PolicyActor(w.reasoner, w.policy, task.instruction, seed,
+                            lambda step: render(step)[1])
     limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
                          noise=NoiseParams() if job.noise and actor is None else None,
