@@ -171,23 +171,52 @@ def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     assert (labels == 1).sum() == 16 - 1 and labels[3:7, 3:7].min() >= 1
     assert labels[0, 0] == 0                 # "a pen" is not a class: left out
     assert patch_labels(ecot.format_trace([(ecot.TASK, "x")]), {"a bowl": 1}, 8).sum() == 0
+    # The gripper's pixel (GRIPPER POSITION's first point) is its own class, over any box.
+    with_tcp = ecot.format_trace([(ecot.VISIBLE, "a bowl [96, 96, 200, 200]"),
+                                  (ecot.GRIPPER, "[130, 100, 10, 10, 12, 12, 14, 14, 16, 16]")])
+    labels = patch_labels(with_tcp, {"a bowl": 1}, grid=8, gripper_class=2).reshape(8, 8)
+    assert labels[3, 4] == 2 and (labels == 2).sum() == 1 and (labels == 1).sum() == 15
+    assert (patch_labels(with_tcp, {"a bowl": 1}, grid=8) == 2).sum() == 0
 
 
-def test_box_loss_is_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
+def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
     from agent.training.cli import run
     from agent.training.report import read_log
-    box = dict(box_weight=0.5)
-    assert run(_args(tiny_data, tmp_path / "a", steps=6, **box)) == 0
+    aux = dict(box_weight=0.5, state_weight=1.0)
+    assert run(_args(tiny_data, tmp_path / "a", steps=6, **aux)) == 0
     log = read_log(tmp_path / "a" / "log.jsonl")
     rows = [r for r in log if "loss" in r]
-    assert all(r["box_loss"] > 0 and 0 <= r["box_acc"] <= 1 for r in rows)
-    assert any("val_box_acc" in r for r in log)
-    assert run(_args(tiny_data, tmp_path / "b", steps=6, stop_after=3, **box)) == 0
-    assert run(_args(tiny_data, tmp_path / "b", steps=6, resume=True, **box)) == 0
+    assert all(r["box_loss"] > 0 and 0 <= r["box_acc"] <= 1 and r["state_loss"] >= 0
+               for r in rows)
+    assert any("val_box_acc" in r and "val_state_loss" in r for r in log)
+    assert run(_args(tiny_data, tmp_path / "b", steps=6, stop_after=3, **aux)) == 0
+    assert run(_args(tiny_data, tmp_path / "b", steps=6, resume=True, **aux)) == 0
     resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
-    assert [r["box_loss"] for r in resumed] == pytest.approx([r["box_loss"] for r in rows], abs=1e-4)
+    for key in ("box_loss", "state_loss"):
+        assert [r[key] for r in resumed] == pytest.approx([r[key] for r in rows], abs=1e-4)
+    with pytest.raises(ValueError, match="auxiliary heads differ"):   # resumed without one
+        run(_args(tiny_data, tmp_path / "b", steps=8, resume=True, box_weight=0.5))
     with pytest.raises(ValueError, match="shift_px"):
-        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, **box))
+        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, box_weight=0.5))
+    with pytest.raises(ValueError, match="state_weight"):
+        run(_args(tiny_data, tmp_path / "d", steps=1, state_weight=-1.0))
+
+
+def test_state_targets_are_standardised_over_the_training_steps():
+    """The state head's targets: TCP x, y, z and the gripper, minus the training steps' mean,
+    over their spread."""
+    from agent.training.aux import STATE_DIMS, state_norm
+    from agent.training.data import AuxTargets, Step
+    rng = np.random.default_rng(0)
+    states = rng.normal([0.4, 0.0, 0.3, 3.1, 0.0, 0.0, 0.5], [0.1, 0.2, 0.05, 0, 0, 0, 0.5], (40, 7))
+    steps = [Step(0, t, b"", "x", "", np.zeros(7, np.float32), s.astype(np.float32))
+             for t, s in enumerate(states)]
+    mean, std = state_norm([steps])
+    assert mean == pytest.approx(states[:, list(STATE_DIMS)].mean(0), abs=1e-5)
+    targets = AuxTargets(state_dims=STATE_DIMS, state_mean=mean, state_std=std)
+    x = (states[:, list(STATE_DIMS)] - mean) / std
+    assert np.abs(x.mean(0)).max() < 1e-5 and np.allclose(x.std(0), 1, atol=1e-4)
+    assert targets.box_classes is None
 
 
 def test_data_spec_weights_repeat_training_episodes_only(tiny_data, tmp_path):
@@ -224,3 +253,19 @@ def test_data_spec_weights_repeat_training_episodes_only(tiny_data, tmp_path):
     assert len(first) == 2
     with pytest.raises(ValueError, match="same --data"):
         load_data(str(tiny_data), counts=[2, 2])
+
+
+def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data, tmp_path):
+    """`--force-upto TAG`: the demonstration's trace up to and including TAG is given, so its
+    subtask and boxes are the demonstration's whatever the (barely trained) model writes after;
+    a tag that is not a reasoning tag is refused by name."""
+    from agent.training.cli import run
+    from agent.training.metrics import free_running_error
+    assert run(_args(tiny_data, tmp_path / "m", steps=2)) == 0
+    ckpt = str(tmp_path / "m" / "export")
+    forced = free_running_error(ckpt, str(tiny_data), [0, 1], max_steps=3, max_new_tokens=12,
+                                force_upto=ecot.MOVE)
+    assert forced["n"] == 3 and forced["subtask_acc"] == 1.0
+    assert forced["boxes_scored"] == 3 and forced["box_px"] == 0.0
+    with pytest.raises(ValueError, match="not a reasoning tag"):
+        free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)

@@ -48,7 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "tower where the shapes match")
     p.add_argument("--box-weight", type=float, default=TrainConfig.box_weight,
                    help="auxiliary box loss: the vision tower's tokens classify which object's "
-                        "VISIBLE OBJECTS box covers each patch (0: off)")
+                        "VISIBLE OBJECTS box, or the gripper's pixel, covers each patch (0: off)")
+    p.add_argument("--state-weight", type=float, default=TrainConfig.state_weight,
+                   help="auxiliary state loss: the vision tower's tokens regress the TCP's "
+                        "position and the gripper's opening (0: off)")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")
@@ -130,7 +133,7 @@ def run(args) -> int:
     import torch
     sums, counts = torch.zeros(9), torch.zeros(9)
     acc_loss, acc_n, acc_tokens, t_win = 0.0, 0, 0, time.monotonic()
-    boxes: list = []
+    aux: list[dict] = []
     bar = tqdm(total=cfg.steps, initial=trainer.step, disable=args.no_progress, unit="step",
                dynamic_ncols=True)
     stop_at = trainer.step + args.stop_after if args.stop_after else cfg.steps
@@ -138,8 +141,8 @@ def run(args) -> int:
         loss, s, c, tokens = trainer.train_step()
         sums, counts = sums + s, counts + c
         acc_loss, acc_n, acc_tokens = acc_loss + loss, acc_n + 1, acc_tokens + tokens
-        if trainer.last_box is not None:
-            boxes.append(trainer.last_box)
+        if trainer.last_aux:
+            aux.append(trainer.last_aux)
         bar.update(1)
         if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
             dt = time.monotonic() - t_win
@@ -147,10 +150,9 @@ def run(args) -> int:
                    "lr": round(trainer.opt.param_groups[0]["lr"], 6),
                    "tokens_per_s": round(acc_tokens / dt), "loss_by_tag": by_tag(sums, counts),
                    "time": time.time()}
-            if boxes:
-                row["box_loss"] = round(sum(b[0] for b in boxes) / len(boxes), 4)
-                row["box_acc"] = round(sum(b[1] for b in boxes) / len(boxes), 4)
-                boxes.clear()
+            for key in (aux[0] if aux else {}):
+                row[key] = round(sum(a[key] for a in aux) / len(aux), 4)
+            aux.clear()
             _append(log_path, row)
             bar.set_postfix(loss=row["loss"], act=row["loss_by_tag"].get("ACTION"),
                             tok_s=row["tokens_per_s"])

@@ -10,10 +10,10 @@ cover the trace and the action, never the prompt. Every label carries a group: t
 content it belongs to (the next tag's id, which ends a step at run time, counts to the step it
 ends), or ACTION for the 7 action ids and EOS.
 
-With box supervision on (`box_classes`), every example also carries the patch labels of its own
-image (`patch_labels`): per image token, the object whose VISIBLE OBJECTS box covers it (the
-smallest where boxes overlap), 0 for none; the training loop's auxiliary head reads them off
-the vision tower's tokens, so that the tower has to say where each object is.
+With auxiliary targets (`AuxTargets`, the training-only heads of `aux.py`), every example also
+carries the patch labels of its own image (`patch_labels`): per image token, the object whose
+VISIBLE OBJECTS box covers it (the smallest where boxes overlap) or the gripper whose pixel is in
+it, 0 for none; and its standardised TCP position and gripper opening (`state`).
 
 A "stale" example (probability `stale_prob`) pairs the current image and action with the trace
 of an earlier step of the same episode and labels only the action: what the Fast ECoT modes ask
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +48,7 @@ class Step:
     instruction: str
     reasoning: str
     action_norm: np.ndarray  # (7,) OpenVLA-normalised, gripper as is
+    state: np.ndarray | None = None  # (7,) observation.state: TCP x, y, z (m), rpy, gripper
 
 
 def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
@@ -111,11 +113,13 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
                                 "`ecot-agent twin record --out DIR`)")
     episodes = []
     for ei, path in enumerate(paths):
-        t = pq.read_table(path, columns=[IMAGE_KEY, "action", "reasoning",
-                                         "language_instruction"]).to_pydict()
+        t = pq.read_table(path, columns=[IMAGE_KEY, "action", "reasoning", "language_instruction",
+                                         "observation.state"]).to_pydict()
         acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
-        episodes.append([Step(ei, i, img["bytes"], instr, reas, acts[i]) for i, (img, instr, reas)
-                         in enumerate(zip(t[IMAGE_KEY], t["language_instruction"], t["reasoning"]))])
+        states = np.asarray(t["observation.state"], np.float32)
+        episodes.append([Step(ei, i, img["bytes"], instr, reas, acts[i], states[i])
+                         for i, (img, instr, reas) in enumerate(
+                             zip(t[IMAGE_KEY], t["language_instruction"], t["reasoning"]))])
     return episodes, stats
 
 
@@ -136,18 +140,25 @@ def object_names(episodes: list[list[Step]]) -> list[str]:
     return sorted({name for ep in episodes for s in ep for name, _ in visible_boxes(s.reasoning)})
 
 
-def patch_labels(reasoning: str, classes: dict[str, int], grid: int) -> np.ndarray:
+def patch_labels(reasoning: str, classes: dict[str, int], grid: int,
+                 gripper_class: int = 0) -> np.ndarray:
     """[grid * grid] int64, row-major like the image tokens: the class of the smallest box that
     overlaps each patch (a box marks every patch it touches, so even a 10 px cube has one), 0
-    elsewhere; names outside `classes` are left out."""
+    elsewhere; names outside `classes` are left out. With `gripper_class`, the patch of the
+    TCP's pixel (GRIPPER POSITION's first point) is that class, over any box."""
     out = np.zeros((grid, grid), np.int64)
     cell = BOX_IMAGE_PX / grid
-    boxes = [(n, b) for n, b in visible_boxes(reasoning) if n in classes]
+    trace = ecot.parse_trace(reasoning)
+    boxes = [(n, b) for n, b in ecot.parse_boxes(trace.get(ecot.VISIBLE)) if n in classes]
     for name, (x1, y1, x2, y2) in sorted(boxes, key=lambda nb: -(nb[1][2] - nb[1][0]) *
                                           (nb[1][3] - nb[1][1])):  # largest first, smallest wins
         c1, c2 = int(min(x1, x2) // cell), int(min(max(x1, x2) // cell, grid - 1))
         r1, r2 = int(min(y1, y2) // cell), int(min(max(y1, y2) // cell, grid - 1))
         out[max(r1, 0):r2 + 1, max(c1, 0):c2 + 1] = classes[name]
+    point = [int(v) for v in re.findall(r"-?\d+", trace.get(ecot.GRIPPER) or "")[:2]]
+    if gripper_class and len(point) == 2:
+        col, row = (int(np.clip(v // cell, 0, grid - 1)) for v in point)
+        out[row, col] = gripper_class
     return out.reshape(-1)
 
 
@@ -205,18 +216,30 @@ def decode_image(blob: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), dtype=np.uint8)
 
 
+@dataclass(frozen=True)
+class AuxTargets:
+    """What `collate` adds for the auxiliary heads: patch labels when `box_classes` (with the
+    gripper's pixel as `gripper_class` when non-zero), the standardised state when
+    `state_mean` is given (over `state_dims` of observation.state)."""
+    box_classes: dict | None = None
+    grid: int = 0
+    gripper_class: int = 0
+    state_dims: tuple[int, ...] = ()
+    state_mean: np.ndarray | None = None
+    state_std: np.ndarray | None = None
+
+
 class Batcher:
     """Seeded sampling of (step, stale?) pairs; the whole state is the numpy generator's."""
 
     def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
-                 brightness: float = 0.0, box_classes: dict[str, int] | None = None,
-                 box_grid: int = 0):
+                 brightness: float = 0.0, targets: AuxTargets | None = None):
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
         self.shift_px, self.brightness = shift_px, brightness
-        self.box_classes, self.box_grid = box_classes, box_grid
+        self.targets = targets
         self.rng = np.random.default_rng(seed)
 
     def state(self) -> dict:
@@ -237,7 +260,7 @@ class Batcher:
         augment = None
         if self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
-        return collate(self.enc, items, augment, self.box_classes, self.box_grid)
+        return collate(self.enc, items, augment, self.targets)
 
 
 def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
@@ -256,11 +279,10 @@ def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
     return np.ascontiguousarray(out)
 
 
-def collate(enc: Encoder, items, augment=None, box_classes: dict[str, int] | None = None,
-            box_grid: int = 0):
+def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None):
     """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
-    through `augment`, uint8 HxWx3 -> same, when given), and with `box_classes` the
-    patch_labels [B, box_grid**2] of each example's own image."""
+    through `augment`, uint8 HxWx3 -> same, when given), and per `targets` the patch_labels
+    [B, grid**2] of each example's own image and its standardised state [B, len(state_dims)]."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
@@ -279,7 +301,14 @@ def collate(enc: Encoder, items, augment=None, box_classes: dict[str, int] | Non
     pixels = torch.cat([preprocess(augment(decode_image(step.image_jpeg))) for step, _ in items])
     batch = {"input_ids": ids, "attention_mask": mask, "labels": labels, "groups": groups,
              "pixel_values": pixels}
-    if box_classes:
+    t = targets or AuxTargets()
+    if t.box_classes:
         batch["patch_labels"] = torch.from_numpy(np.stack(
-            [patch_labels(step.reasoning, box_classes, box_grid) for step, _ in items]))
+            [patch_labels(step.reasoning, t.box_classes, t.grid, t.gripper_class)
+             for step, _ in items]))
+    if t.state_mean is not None:
+        if any(step.state is None for step, _ in items):
+            raise ValueError("the state head needs observation.state in every recorded step")
+        x = np.stack([step.state[list(t.state_dims)] for step, _ in items])
+        batch["state"] = torch.from_numpy(((x - t.state_mean) / t.state_std).astype(np.float32))
     return batch

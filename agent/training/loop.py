@@ -56,8 +56,11 @@ class TrainConfig:
     init_from: str = ""          # a twin checkpoint that starts the run: its decoder and tokenizer,
                                  # and its vision tower where the shapes match
     box_weight: float = 0.0      # weight of the auxiliary box loss: a linear head on the vision
-                                 # tower's tokens classifies which object's box covers each patch
-                                 # (data.patch_labels); a training-only head, not in the checkpoint
+                                 # tower's tokens classifies which object's box, or the gripper's
+                                 # pixel, covers each patch (data.patch_labels; aux.py)
+    state_weight: float = 0.0    # weight of the auxiliary state loss: a linear map from the image
+                                 # tokens to the TCP's position and the gripper's opening (aux.py)
+                                 # Both heads are training-only, not in the checkpoint.
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -132,16 +135,19 @@ class Trainer:
                                  vision_stem=cfg.vision_stem,
                                  patch_px=32 if cfg.vision_stem == "conv" else 28)
         self.model = TwinPolicy(self.model_cfg).train()
-        self.box_head, self.box_names, self._vision_out = None, [], {}
-        self.last_box: tuple[float, float] | None = None  # the last step's (box loss, accuracy)
-        if cfg.box_weight > 0:
-            self._init_box_head(episodes)
+        self.aux, self.box_names, self._vision_out = None, [], {}
+        self.last_aux: dict[str, float] = {}  # the last step's auxiliary losses (aux.AuxHeads)
+        for key in ("box_weight", "state_weight"):
+            if not getattr(cfg, key) >= 0:
+                raise ValueError(f"{key} = {getattr(cfg, key)}: a loss weight is >= 0 (0: off)")
+        if cfg.box_weight > 0 or cfg.state_weight > 0:
+            self._init_aux(train)
         self.init_parts: list[str] = []
         if cfg.init_from:
             self._init_from(cfg.init_from)
         params = list(self.model.named_parameters())
-        if self.box_head is not None:
-            params += [(f"box_head.{n}", p) for n, p in self.box_head.named_parameters()]
+        if self.aux is not None:
+            params += [(f"aux.{n}", p) for n, p in self.aux.named_parameters()]
         decay = [p for n, p in params if p.ndim >= 2]
         no_decay = [p for n, p in params if p.ndim < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -150,31 +156,34 @@ class Trainer:
         self.step = 0
         self.n_train_steps = len(self.batcher.steps)
 
-    def _init_box_head(self, episodes) -> None:
-        import torch
-        if self.cfg.shift_px:
+    def _init_aux(self, train) -> None:
+        from .aux import GRIPPER_CLASS, STATE_DIMS, AuxHeads, state_norm
+        if self.cfg.box_weight > 0 and self.cfg.shift_px:
             raise ValueError("box_weight > 0 with shift_px > 0: the boxes are the unshifted "
                              "image's; set one of them to 0")
-        self.box_names = D.object_names(episodes)
-        if not self.box_names:
-            raise ValueError("box_weight > 0, but no VISIBLE OBJECTS box in the demonstrations")
-        classes = {n: i + 1 for i, n in enumerate(self.box_names)}
-        self.batcher.box_classes = classes
-        self.batcher.box_grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
-        self.box_head = torch.nn.Linear(self.model_cfg.vision_width, len(classes) + 1)
+        grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
+        classes, mean, std = None, None, None
+        if self.cfg.box_weight > 0:
+            self.box_names = D.object_names(train) + [GRIPPER_CLASS]
+            if len(self.box_names) == 1:
+                raise ValueError("box_weight > 0, but no VISIBLE OBJECTS box in the demonstrations")
+            classes = {n: i + 1 for i, n in enumerate(self.box_names)}
+        if self.cfg.state_weight > 0:
+            mean, std = state_norm(train)
+        self.batcher.targets = D.AuxTargets(classes, grid, len(self.box_names) if classes else 0,
+                                            STATE_DIMS, mean, std)
+        self.aux = AuxHeads(self.model_cfg.num_image_tokens, self.model_cfg.vision_width,
+                            len(self.box_names), self.cfg.state_weight > 0)
         self.model.vision.register_forward_hook(
             lambda _m, _i, out: self._vision_out.__setitem__("tokens", out))
 
-    def box_loss(self, batch):
-        """(cross-entropy of the box head on the last vision forward, accuracy on the patches
-        that hold an object)."""
-        import torch.nn.functional as F
-        logits = self.box_head(self._vision_out.pop("tokens").float())
-        labels = batch["patch_labels"]
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
-        obj = labels > 0
-        acc = (logits.argmax(-1)[obj] == labels[obj]).float().mean() if obj.any() else ce.new_zeros(())
-        return ce, float(acc)
+    def aux_losses(self, batch):
+        """(the weighted sum of the auxiliary losses, each as a float) on the last vision
+        forward."""
+        parts = self.aux.losses(self._vision_out.pop("tokens"), batch)
+        total = sum(w * parts[k] for k, w in (("box_loss", self.cfg.box_weight),
+                                              ("state_loss", self.cfg.state_weight)) if k in parts)
+        return total, {k: float(v.detach()) if hasattr(v, 'detach') else v for k, v in parts.items()}
 
     def _init_from(self, ckpt_dir: str) -> None:
         """The decoder's weights from a twin checkpoint (same tokenizer and decoder shape), and
@@ -207,8 +216,8 @@ class Trainer:
                  "batcher": self.batcher.state(), "torch_rng": torch.get_rng_state(),
                  "py_rng": random.getstate(), "np_rng": np.random.get_state(),
                  "config": asdict(self.cfg)}
-        if self.box_head is not None:
-            state["box_head"], state["box_names"] = self.box_head.state_dict(), self.box_names
+        if self.aux is not None:
+            state["aux"], state["box_names"] = self.aux.state_dict(), self.box_names
         tmp = self.out / "state.pt.tmp"
         torch.save(state, tmp)
         os.replace(tmp, self.out / "state.pt")
@@ -220,11 +229,12 @@ class Trainer:
             return False
         state = torch.load(path, weights_only=False)
         self.model.load_state_dict(state["model"])
-        if self.box_head is not None:
-            if state.get("box_names") != self.box_names:
-                raise ValueError(f"{path}: its box classes differ from this data's (resume with "
-                                 "the same --data and --box-weight as the first start)")
-            self.box_head.load_state_dict(state["box_head"])
+        mine = sorted(self.aux.state_dict()) if self.aux is not None else []
+        if sorted(state.get("aux", {})) != mine or state.get("box_names", []) != self.box_names:
+            raise ValueError(f"{path}: its auxiliary heads differ from this run's (resume with "
+                             "the same --data, --box-weight and --state-weight as the first start)")
+        if self.aux is not None:
+            self.aux.load_state_dict(state["aux"])
         self.opt.load_state_dict(state["opt"])
         self.step = int(state["step"])
         self.batcher.set_state(state["batcher"])
@@ -261,12 +271,11 @@ class Trainer:
             group["lr"] = lr_at(self.cfg, self.step)
         batch = self.batcher.sample()
         loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
-        self.last_box = None
+        self.last_aux = {}
         total = loss
-        if self.box_head is not None:
-            box, acc = self.box_loss(batch)
-            total = loss + self.cfg.box_weight * box
-            self.last_box = (float(box.detach()), acc)
+        if self.aux is not None:
+            extra, self.last_aux = self.aux_losses(batch)
+            total = loss + extra
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         params = [p for g in self.opt.param_groups for p in g["params"]]
@@ -283,22 +292,20 @@ class Trainer:
         rng = np.random.default_rng(self.cfg.seed + 11)  # the same items every time
         pick = [steps[i] for i in rng.choice(len(steps), min(max_items, len(steps)), replace=False)]
         sums, counts, total, n = torch.zeros(len(D.GROUPS)), torch.zeros(len(D.GROUPS)), 0.0, 0
-        box = []
+        aux: list[dict] = []
         self.model.eval()
         with torch.no_grad():
             for i in range(0, len(pick), self.cfg.batch_size):
                 batch = D.collate(self.enc, [(s, None) for s in pick[i:i + self.cfg.batch_size]],
-                                  None, self.batcher.box_classes, self.batcher.box_grid)
+                                  None, self.batcher.targets)
                 loss, s, c, _ = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
                 sums += s
                 counts += c
                 total, n = total + float(loss), n + 1
-                if self.box_head is not None:
-                    ce, acc = self.box_loss(batch)
-                    box.append((float(ce), acc))
+                if self.aux is not None:
+                    aux.append(self.aux_losses(batch)[1])
         self.model.train()
         out = {"val_loss": round(total / n, 4), "val_loss_by_tag": by_tag(sums, counts)}
-        if box:
-            out["val_box_loss"] = round(float(np.mean([b[0] for b in box])), 4)
-            out["val_box_acc"] = round(float(np.mean([b[1] for b in box])), 4)
+        for key in (aux[0] if aux else {}):
+            out[f"val_{key}"] = round(float(np.mean([a[key] for a in aux])), 4)
         return out

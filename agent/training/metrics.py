@@ -58,9 +58,11 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 
 
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
-                       max_new_tokens: int = 400) -> dict:
+                       max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "no_action", "n"}: greedy generation
-    of the whole trace and action on `max_steps` evenly spaced recorded steps."""
+    of the whole trace and action on `max_steps` evenly spaced recorded steps. `force_upto`
+    (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
+    lets the model write the rest: which reasoning step the action's error comes from."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -71,6 +73,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
     acts, stats = ActionTokenizer(len(tok)), load_stats(f"{ckpt_dir}/dataset_statistics.json")
     action_id = tok.convert_tokens_to_ids(ecot.ACTION)
+    enc = D.Encoder(tok)
+    if force_upto is not None and force_upto not in ecot.TAGS[:-1]:
+        raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
+                         f"one of {', '.join(ecot.TAGS[:-1])}")
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in ep]
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
@@ -79,24 +85,31 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         for s in steps:
             prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
                                                      add_special_tokens=False)
+            forced: list[int] = []
+            for tag, content in (enc.trace_ids(s.reasoning) if force_upto else []):
+                forced += [enc.tag_id[tag]] + content
+                if tag == force_upto:
+                    break
+            prompt += forced
             embeds = model.inputs_embeds(torch.tensor([prompt]),
                                          preprocess(D.decode_image(s.image_jpeg).copy()))
             out = model.llm.generate(inputs_embeds=embeds, max_new_tokens=max_new_tokens,
                                      attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
                                      do_sample=False, eos_token_id=tok.eos_token_id,
                                      pad_token_id=tok.pad_token_id)[0].tolist()
-            if action_id not in out or len(out) < out.index(action_id) + 8:
-                missing += 1
-                continue
-            k = out.index(action_id)
-            pred = acts.decode(out[k + 1:k + 8])
-            err.append(np.abs(stats.unnormalize(pred)[:3] - stats.unnormalize(s.action_norm)[:3]))
-            grip.append((pred[6] > 0.5) == (s.action_norm[6] > 0.5))
+            out = forced + out
+            k = out.index(action_id) if action_id in out else len(out)
             mine, truth = ecot.parse_trace(tok.decode(out[:k])), ecot.parse_trace(s.reasoning)
             subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
             a, b = (sorted(ecot.parse_boxes(t.get(ecot.VISIBLE))) for t in (mine, truth))
             if a and len(a) == len(b) and [n for n, _ in a] == [n for n, _ in b]:
                 box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
+            if len(out) < k + 8:
+                missing += 1
+                continue
+            pred = acts.decode(out[k + 1:k + 8])
+            err.append(np.abs(stats.unnormalize(pred)[:3] - stats.unnormalize(s.action_norm)[:3]))
+            grip.append((pred[6] > 0.5) == (s.action_norm[6] > 0.5))
     mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
             "box_px": mean(box), "boxes_scored": len(box), "no_action": missing, "n": len(steps)}
@@ -111,6 +124,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=0, help="steps scored (0: 256, --free 48)")
     p.add_argument("--free", action="store_true",
                    help="free-running: the model writes its own trace before the action")
+    p.add_argument("--force-upto", default=None, metavar="TAG",
+                   help="with --free: the demonstration's trace up to and including TAG "
+                        "(e.g. 'VISIBLE OBJECTS:'), the model writes the rest")
     args = p.parse_args(argv)
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
     from pathlib import Path
@@ -121,7 +137,8 @@ def main(argv=None) -> int:
     else:
         idx = [int(x) for x in args.episodes.split(",") if x.strip()]
     if args.free:
-        print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48)))
+        print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48,
+                                            force_upto=args.force_upto)))
     else:
         print(json.dumps(action_error(args.checkpoint, args.data, idx, args.max_steps or 256)))
     return 0

@@ -1,0 +1,53 @@
+"""Training-only heads on the vision tower's tokens: they make the tower say, in its own
+features, where things are, so that the decoder can read positions off an unseen layout rather
+than remember each layout's trace. Neither is part of the exported checkpoint.
+
+- the box head (`box_weight`): per image token, a linear classifier of which object's VISIBLE
+  OBJECTS box covers that patch, or whether the gripper's pixel (GRIPPER POSITION's first point)
+  is in it (`data.patch_labels`), 0 for none;
+- the state head (`state_weight`): one linear map from all the image tokens to the TCP's
+  position (x, y, z in the base frame, `observation.state`) and the gripper's opening,
+  standardised with the training episodes' mean and spread. The reasoning's MOVE REASONING (is
+  the cube below, in front of the gripper?) needs where the gripper is in 3-D; a held-out
+  check showed that this, not the boxes, is where a free-running trace goes wrong
+  (docs/training.md, "Where the free-running action goes wrong").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+GRIPPER_CLASS = "the gripper"     # the box head's class for the TCP's pixel
+STATE_DIMS = (0, 1, 2, 6)         # observation.state: x, y, z (m), gripper opening (0..1)
+
+
+def state_norm(episodes) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) of the state head's targets over the episodes' steps."""
+    x = np.asarray([s.state[list(STATE_DIMS)] for ep in episodes for s in ep], np.float64)
+    return x.mean(0).astype(np.float32), np.maximum(x.std(0), 1e-3).astype(np.float32)
+
+
+class AuxHeads(torch.nn.Module):
+    def __init__(self, n_tokens: int, width: int, n_box_classes: int, state: bool):
+        super().__init__()
+        self.box = torch.nn.Linear(width, n_box_classes + 1) if n_box_classes else None
+        self.state = torch.nn.Linear(n_tokens * width, len(STATE_DIMS)) if state else None
+
+    def losses(self, tokens: torch.Tensor, batch: dict) -> dict[str, torch.Tensor | float]:
+        """{"box_loss", "box_acc" (on the patches that hold something), "state_loss" (mean
+        squared error in standard deviations)} for the heads there are."""
+        tokens = tokens.float()
+        out: dict = {}
+        if self.box is not None:
+            logits = self.box(tokens)
+            labels = batch["patch_labels"]
+            out["box_loss"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
+            hit = labels > 0
+            out["box_acc"] = float((logits.argmax(-1)[hit] == labels[hit]).float().mean()) \
+                if hit.any() else 0.0
+        if self.state is not None:
+            pred = self.state(tokens.reshape(tokens.shape[0], -1))
+            out["state_loss"] = F.mse_loss(pred, batch["state"])
+        return out
