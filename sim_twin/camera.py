@@ -5,7 +5,6 @@ rasteriser."""
 
 from __future__ import annotations
 
-import io
 import logging
 import math
 import threading
@@ -13,11 +12,11 @@ import time
 
 import mujoco
 import numpy as np
-from PIL import Image
 
 from agent.bus.keys import Keys
 from agent.bus.messages import CameraInfo, Frame, now_ns
 from agent.config import CameraConfig
+from drivers import frame_codec
 
 from .scene import CAMERA_FOVY_DEG, CAMERA_NAME
 from .sim import TwinSim
@@ -42,11 +41,8 @@ def camera_info(cfg: CameraConfig) -> CameraInfo:
 
 
 def encode_color(rgb: np.ndarray, cfg: CameraConfig) -> tuple[str, bytes]:
-    if cfg.encoding == "rgb8":
-        return "rgb8", rgb.tobytes()
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="JPEG", quality=cfg.jpeg_quality)
-    return "jpeg", buf.getvalue()
+    """The twin's frames are encoded as the camera driver's are (drivers/frame_codec.py)."""
+    return cfg.encoding, frame_codec.encode_color(rgb, cfg.encoding, cfg.jpeg_quality)
 
 
 def depth_mm(depth_m: np.ndarray) -> np.ndarray:

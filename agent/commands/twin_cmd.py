@@ -63,14 +63,16 @@ def add_commands(sub) -> None:
 
 
 def add_policy_arguments(parser) -> None:
-    """`twin record`'s DAgger options (sim_twin.record's own CLI takes them from here)."""
+    """`twin record`'s DAgger options (sim_twin.record's own CLI takes them from here), with
+    `sim_twin.relabel.PolicySpec`'s defaults (that module imports numpy only)."""
+    from sim_twin.relabel import PolicySpec
     parser.add_argument("--policy", metavar="CKPT", default="",
                         help="record this twin policy's rollouts relabelled by the expert "
                              "(DAgger) instead of the expert's demonstrations")
-    parser.add_argument("--policy-mode", default="fast", help="with --policy: its scheduler")
-    parser.add_argument("--expert-prob", type=float, default=0.3,
+    parser.add_argument("--policy-mode", default=PolicySpec.mode, help="with --policy: its scheduler")
+    parser.add_argument("--expert-prob", type=float, default=PolicySpec.expert_prob,
                         help="with --policy: the share of steps the expert's action is executed")
-    parser.add_argument("--stage-s", type=float, default=30.0,
+    parser.add_argument("--stage-s", type=float, default=PolicySpec.stage_s,
                         help="with --policy: the rollout's length per stage, simulated seconds")
 
 
