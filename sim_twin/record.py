@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
+from .expert import PHASES
 from .suites import resolve_suites
 
 # The recorder's physics rate: 500 Hz (the twin's config allows 500..; it serves at 1000) halves
@@ -205,6 +206,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     todo = jobs[writer.next_index:]
     bar = _progress(len(jobs), writer.next_index, progress)
     started, frames, skipped, cpu_s, solved = time.perf_counter(), 0, [], 0.0, []
+    reached: list[set] = []  # each rollout's expert phases
     args = (width, height, jpeg_quality, physics_hz, policy)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
@@ -224,6 +226,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             writer.write(ep)
             frames += len(ep.action)
             solved.append(bool(ep.extra.get("success", True)))
+            reached.append(set(ep.phase))
             bar.update(1)
     finally:
         bar.close()
@@ -246,7 +249,11 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             "bytes": sum(p.stat().st_size for p in writer.root.rglob("*") if p.is_file()),
             # A policy's rollouts: the share it solved (in process, synchronous at 5 Hz; the
             # expert acting on --expert-prob of the steps).
-            **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4)}
+            # and how far it got: the share of rollouts in which the expert's phase (the state
+            # the policy brought about) reached each phase at least once.
+            **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4),
+                "policy_phases_reached": {p: round(sum(p in r for r in reached) / max(1, len(reached)), 4)
+                                          for p in PHASES}}
                if policy is not None else {})}
 
 

@@ -173,7 +173,10 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
            "--stage-s", "3", "--seed", "7"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert json.loads(done.stdout.strip().splitlines()[-1])["policy_success_rate"] == 0.0
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["policy_success_rate"] == 0.0
+    assert report["policy_phases_reached"]["approach"] == 1.0      # every episode starts there
+    assert report["policy_phases_reached"]["done"] == 0.0
     meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
     assert meta["policy_mode"] == "fast" and meta["success"] is False and not meta["noise"]
     assert meta["length"] == 15  # 3 simulated seconds at 5 Hz
