@@ -132,6 +132,45 @@ def test_augmentation_shifts_and_brightens_within_bounds():
     assert np.array_equal(augment_image(img, rng, 0, 0.0), img)
 
 
+def test_shifted_labels_move_with_the_image(tiny_data):
+    """`--shift-labels`: the image moved by (dx, dy) comes with its boxes and gripper points
+    moved as far in the 256 px label frame (clipped to it), the rest of the trace as it was."""
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import (BOX_IMAGE_PX, IMAGE_PX, Batcher, Encoder, augment_image,
+                                     load_steps, shift_trace, visible_boxes)
+    trace = ecot.format_trace([(ecot.TASK, "Put the cube in the bowl."),
+                               (ecot.VISIBLE, "a bowl [0, 96, 200, 255], a red cube [130, 130, 140, 140]"),
+                               (ecot.MOVE, "move down"),
+                               (ecot.GRIPPER, "[120, 107, 119, 111, 118, 115, 117, 118, 116, 121]")])
+    assert shift_trace(trace, 0, 0) == trace
+    moved = ecot.parse_trace(shift_trace(trace, 5, -3))
+    assert visible_boxes(moved.text()) == [("a bowl", (5, 93, 205, 252)), ("a red cube", (135, 127, 145, 137))]
+    assert ecot.parse_gripper(moved.get(ecot.GRIPPER))[0] == (125, 104)
+    assert moved.get(ecot.MOVE) == "move down" and moved.get(ecot.TASK) == "Put the cube in the bowl."
+    assert visible_boxes(shift_trace(trace, -10, 10))[0][1] == (0, 106, 190, 255)   # clipped
+    img = np.zeros((224, 224, 3), np.uint8)
+    img[100, 100] = 255
+    out = augment_image(img, np.random.default_rng(0), 5, 0.0, move=(3, -2))
+    assert np.argwhere(out[..., 0] == 255).tolist() == [[98, 103]]
+    # In the sampler: each example's trace moved by its own image's shift.
+    episodes, _ = load_steps(tiny_data)
+    spot = np.zeros((224, 224, 3), np.uint8)
+    spot[99:102, 99:102] = 255                        # a 3 px spot centred on (100, 100)
+    for ep in episodes:
+        for st in ep:
+            st.reasoning = ecot.format_trace([(ecot.GRIPPER, "[112, 112, 0, 0, 0, 0, 0, 0, 0, 0]")])
+            st.image_jpeg = _jpeg(spot)
+    tok = build_tokenizer(texts=[episodes[0][0].reasoning])
+    batcher = Batcher(episodes, Encoder(tok), 6, seed=0, shift_px=5, shift_labels=True)
+    batch = batcher.sample()
+    for b in range(6):
+        text = tok.decode(batch["input_ids"][b][batch["attention_mask"][b] > 0])
+        gx, gy = ecot.parse_gripper(ecot.parse_trace(text).get(ecot.GRIPPER))[0]
+        py, px = (batch["pixel_values"][b, 0] > 0.5).nonzero().float().mean(0).tolist()
+        scale = BOX_IMAGE_PX / IMAGE_PX
+        assert abs(gx - (112 + (px - 100) * scale)) <= 1 and abs(gy - (112 + (py - 100) * scale)) <= 1
+
+
 def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
     """--init-from: the new run's decoder starts as the checkpoint's (its tokenizer copied in);
     the vision tower is new; a decoder of another shape is refused, naming the flags."""

@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="augmentation: random image shift up to this many pixels (0: none)")
     p.add_argument("--brightness", type=float, default=TrainConfig.brightness,
                    help="augmentation: brightness factor 1 +- this (0: none)")
+    p.add_argument("--shift-labels", action="store_true",
+                   help="with --shift-px: move the trace's boxes and gripper points with the "
+                        "shifted image")
     p.add_argument("--init-from", default="", metavar="CKPT",
                    help="start from a twin checkpoint: its decoder and tokenizer, and its vision "
                         "tower where the shapes match")

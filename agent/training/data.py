@@ -25,7 +25,7 @@ from __future__ import annotations
 import io
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ GROUPS: tuple[str, ...] = tuple(t for t in ecot.BRIDGE_ORDER)  # ACTION last
 GROUP_INDEX = {t: i for i, t in enumerate(GROUPS)}
 IMAGE_KEY = "observation.images.front_224"
 BOX_IMAGE_PX = 256  # the VISIBLE OBJECTS boxes' pixel frame (sim_twin/annotate.py)
+IMAGE_PX = 224      # the training images' (IMAGE_KEY) size
 
 
 @dataclass
@@ -234,11 +235,12 @@ class Batcher:
 
     def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
-                 brightness: float = 0.0, targets: AuxTargets | None = None):
+                 brightness: float = 0.0, targets: AuxTargets | None = None,
+                 shift_labels: bool = False):
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
-        self.shift_px, self.brightness = shift_px, brightness
+        self.shift_px, self.brightness, self.shift_labels = shift_px, brightness, shift_labels
         self.targets = targets
         self.rng = np.random.default_rng(seed)
 
@@ -258,25 +260,56 @@ class Batcher:
             src = self.episodes[step.episode][step.t - lag] if s_ and step.t >= lag else None
             items.append((step, src))
         augment = None
-        if self.shift_px or self.brightness:
+        if self.shift_labels and self.shift_px:
+            # The boxes and gripper points move with the image: a layout is no longer one
+            # fixed text to remember.
+            moves = self.rng.integers(-self.shift_px, self.shift_px + 1, (len(items), 2))
+            scale = BOX_IMAGE_PX / IMAGE_PX
+            items = [(replace(step, reasoning=shift_trace(step.reasoning, mx * scale, my * scale)),
+                      src and replace(src, reasoning=shift_trace(src.reasoning, mx * scale, my * scale)))
+                     for (step, src), (mx, my) in zip(items, moves)]
+            queue = iter(moves)
+            augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness,
+                                                next(queue))
+        elif self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
         return collate(self.enc, items, augment, self.targets)
 
 
 def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
-                  brightness: float) -> np.ndarray:
-    """A random shift of up to `shift_px` each way (edge-padded, the size kept) and a brightness
-    factor in 1 +- `brightness`; uint8 in, uint8 out."""
+                  brightness: float, move: tuple[int, int] | None = None) -> np.ndarray:
+    """A random shift of up to `shift_px` each way (edge-padded, the size kept; `move`: the
+    content's shift (dx, dy) in pixels instead of a random one) and a brightness factor in
+    1 +- `brightness`; uint8 in, uint8 out."""
     out = img
     if shift_px:
         h, w = img.shape[:2]
         padded = np.pad(img, ((shift_px, shift_px), (shift_px, shift_px), (0, 0)), mode="edge")
-        dy, dx = rng.integers(0, 2 * shift_px + 1, 2)
+        if move is None:
+            dy, dx = rng.integers(0, 2 * shift_px + 1, 2)
+        else:  # the crop's offset that moves the content by `move`
+            dx, dy = shift_px - int(move[0]), shift_px - int(move[1])
         out = padded[dy:dy + h, dx:dx + w]
     if brightness:
         factor = 1.0 + rng.uniform(-brightness, brightness)
         out = np.clip(out.astype(np.float32) * factor, 0, 255).astype(np.uint8)
     return np.ascontiguousarray(out)
+
+
+_POINTS_RE = re.compile(r"\[([-\d,\s]+)\]")
+
+
+def shift_trace(reasoning: str, dx_px: float, dy_px: float) -> str:
+    """The trace with its VISIBLE OBJECTS boxes and GRIPPER POSITION points moved by (dx, dy)
+    pixels of the 256 px label frame (clipped to it): the labels of an image shifted so."""
+    def move(m):
+        nums = [int(v) for v in m.group(1).split(",") if v.strip()]
+        out = [int(np.clip(round(v + (dx_px if i % 2 == 0 else dy_px)), 0, BOX_IMAGE_PX - 1))
+               for i, v in enumerate(nums)]
+        return "[" + ", ".join(str(v) for v in out) + "]"
+    steps = ecot.parse_trace(reasoning).steps
+    return ecot.format_trace([(tag, _POINTS_RE.sub(move, text) if tag in (ecot.VISIBLE, ecot.GRIPPER)
+                               else text) for tag, text in steps])
 
 
 def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None):

@@ -53,6 +53,8 @@ class TrainConfig:
     vision_stem: str = "patch"   # "patch" (ViT patches, 64 image tokens) or "conv" (a CNN, 49)
     shift_px: int = 0            # image augmentation: random shift up to this many pixels
     brightness: float = 0.0      # image augmentation: brightness factor 1 +- this
+    shift_labels: bool = False   # with shift_px: the trace's boxes and gripper points move with
+                                 # the image (else they stay: a <= shift_px error)
     init_from: str = ""          # a twin checkpoint that starts the run: its decoder and tokenizer,
                                  # and its vision tower where the shapes match
     box_weight: float = 0.0      # weight of the auxiliary box loss: a linear head on the vision
@@ -127,7 +129,8 @@ class Trainer:
         train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed, weights)
         self.enc = D.Encoder(tokenizer)
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
-                                 cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness)
+                                 cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness,
+                                 shift_labels=cfg.shift_labels)
         self.val = renumber(val)
         heads = max(1, cfg.hidden // 64)
         self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
@@ -158,9 +161,10 @@ class Trainer:
 
     def _init_aux(self, train) -> None:
         from .aux import GRIPPER_CLASS, STATE_DIMS, AuxHeads, state_norm
-        if self.cfg.box_weight > 0 and self.cfg.shift_px:
+        if self.cfg.box_weight > 0 and self.cfg.shift_px and not self.cfg.shift_labels:
             raise ValueError("box_weight > 0 with shift_px > 0: the boxes are the unshifted "
-                             "image's; set one of them to 0")
+                             "image's; set one of them to 0, or move the labels with the image "
+                             "(--shift-labels)")
         grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
         classes, mean, std = None, None, None
         if self.cfg.box_weight > 0:
