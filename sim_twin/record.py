@@ -252,8 +252,8 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             # and how far it got: the share of rollouts in which the expert's phase (the state
             # the policy brought about) reached each phase at least once.
             **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4),
-                "policy_phases_reached": {p: round(sum(p in r for r in reached) / max(1, len(reached)), 4)
-                                          for p in PHASES}}
+                "policy_phases_reached": {
+                    p: round(sum(p in r for r in reached) / max(1, len(reached)), 4) for p in PHASES}}
                if policy is not None else {})}
 
 

@@ -114,10 +114,12 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
                                 "`ecot-agent twin record --out DIR`)")
     episodes = []
     for ei, path in enumerate(paths):
-        t = pq.read_table(path, columns=[IMAGE_KEY, "action", "reasoning", "language_instruction",
-                                         "observation.state"]).to_pydict()
+        columns = [IMAGE_KEY, "action", "reasoning", "language_instruction"]
+        has_state = "observation.state" in pq.read_schema(path).names
+        t = pq.read_table(path, columns=columns + ["observation.state"] * has_state).to_pydict()
         acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
-        states = np.asarray(t["observation.state"], np.float32)
+        states = np.asarray(t["observation.state"], np.float32) if has_state else \
+            [None] * len(acts)
         episodes.append([Step(ei, i, img["bytes"], instr, reas, acts[i], states[i])
                          for i, (img, instr, reas) in enumerate(
                              zip(t[IMAGE_KEY], t["language_instruction"], t["reasoning"]))])
@@ -156,9 +158,9 @@ def patch_labels(reasoning: str, classes: dict[str, int], grid: int,
         c1, c2 = int(min(x1, x2) // cell), int(min(max(x1, x2) // cell, grid - 1))
         r1, r2 = int(min(y1, y2) // cell), int(min(max(y1, y2) // cell, grid - 1))
         out[max(r1, 0):r2 + 1, max(c1, 0):c2 + 1] = classes[name]
-    point = [int(v) for v in re.findall(r"-?\d+", trace.get(ecot.GRIPPER) or "")[:2]]
-    if gripper_class and len(point) == 2:
-        col, row = (int(np.clip(v // cell, 0, grid - 1)) for v in point)
+    points = ecot.parse_gripper(trace.get(ecot.GRIPPER))
+    if gripper_class and points:
+        col, row = (int(np.clip(v // cell, 0, grid - 1)) for v in points[0])
         out[row, col] = gripper_class
     return out.reshape(-1)
 
@@ -265,8 +267,11 @@ class Batcher:
             # fixed text to remember.
             moves = self.rng.integers(-self.shift_px, self.shift_px + 1, (len(items), 2))
             scale = BOX_IMAGE_PX / IMAGE_PX
-            items = [(replace(step, reasoning=shift_trace(step.reasoning, mx * scale, my * scale)),
-                      src and replace(src, reasoning=shift_trace(src.reasoning, mx * scale, my * scale)))
+
+            def moved(step, mx, my):
+                return step and replace(step, reasoning=shift_trace(step.reasoning, mx * scale,
+                                                                    my * scale))
+            items = [(moved(step, mx, my), moved(src, mx, my))
                      for (step, src), (mx, my) in zip(items, moves)]
             queue = iter(moves)
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness,
@@ -307,9 +312,9 @@ def shift_trace(reasoning: str, dx_px: float, dy_px: float) -> str:
         out = [int(np.clip(round(v + (dx_px if i % 2 == 0 else dy_px)), 0, BOX_IMAGE_PX - 1))
                for i, v in enumerate(nums)]
         return "[" + ", ".join(str(v) for v in out) + "]"
-    steps = ecot.parse_trace(reasoning).steps
-    return ecot.format_trace([(tag, _POINTS_RE.sub(move, text) if tag in (ecot.VISIBLE, ecot.GRIPPER)
-                               else text) for tag, text in steps])
+    points = (ecot.VISIBLE, ecot.GRIPPER)
+    return ecot.format_trace([(tag, _POINTS_RE.sub(move, text) if tag in points else text)
+                              for tag, text in ecot.parse_trace(reasoning).steps])
 
 
 def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None):

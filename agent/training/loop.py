@@ -187,7 +187,8 @@ class Trainer:
         parts = self.aux.losses(self._vision_out.pop("tokens"), batch)
         total = sum(w * parts[k] for k, w in (("box_loss", self.cfg.box_weight),
                                               ("state_loss", self.cfg.state_weight)) if k in parts)
-        return total, {k: float(v.detach()) if hasattr(v, 'detach') else v for k, v in parts.items()}
+        return total, {k: float(v.detach()) if hasattr(v, "detach") else v
+                       for k, v in parts.items()}
 
     def _init_from(self, ckpt_dir: str) -> None:
         """The decoder's weights from a twin checkpoint (same tokenizer and decoder shape), and
