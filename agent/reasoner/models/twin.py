@@ -17,6 +17,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -187,5 +188,7 @@ class TwinPolicy(nn.Module):
 
 def preprocess(rgb_uint8, dtype=torch.float32) -> torch.Tensor:
     """HxWx3 uint8 (already 224x224) -> [1, 3, H, W] normalised."""
+    if isinstance(rgb_uint8, np.ndarray) and not rgb_uint8.flags.writeable:
+        rgb_uint8 = rgb_uint8.copy()  # a frame decoded from a bus buffer is read-only
     x = torch.as_tensor(rgb_uint8).permute(2, 0, 1).unsqueeze(0).to(dtype) / 255.0
     return (x - IMAGE_MEAN) / IMAGE_STD
