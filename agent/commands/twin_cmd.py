@@ -147,8 +147,11 @@ def _record(args) -> int:
     if report["skipped"]:
         print(f"skipped (the expert failed every retry): {', '.join(report['skipped'])}")
     if "policy_success_rate" in report:
+        reached = ", ".join(f"{phase} {share:.0%}" for phase, share
+                            in report["policy_phases_reached"].items())
         print(f"the policy's rollouts solved {report['policy_success_rate']:.0%} of these episodes "
-              f"(the expert acting on {args.expert_prob:.0%} of the steps)")
+              f"(the expert acting on {args.expert_prob:.0%} of the steps); the share that "
+              f"reached each expert phase: {reached}")
     return 0
 
 
