@@ -92,9 +92,12 @@ class _Progress:
         self.bar.refresh()
 
     def trace(self, t) -> None:
-        """One compact line per reasoning step: subtask, move and timing."""
-        tags = {s.get("tag"): str(s.get("text", "")).strip() for s in t.steps}
-        parts = [f"{tag.lower()}: {tags[tag][:48]}" for tag in ("SUBTASK", "MOVE") if tags.get(tag)]
+        """One compact line per reasoning step: subtask, move and timing (from the trace the
+        action was conditioned on, so a fast-async step shows its cached reasoning too)."""
+        from agent.reasoner import ecot
+        trace = ecot.parse_trace(t.text)
+        parts = [f"{tag.rstrip(':').lower()}: {trace.get(tag).strip()[:48]}"
+                 for tag in (ecot.SUBTASK, ecot.MOVE) if trace.get(tag).strip()]
         if not parts:
             parts = [t.text.strip().replace("\n", " ")[:96]]
         ms = (t.t_ready_mono_ns - t.t_start_mono_ns) / 1e6 if t.t_start_mono_ns else 0.0
