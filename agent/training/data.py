@@ -115,8 +115,9 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
     episodes = []
     for ei, path in enumerate(paths):
         columns = [IMAGE_KEY, "action", "reasoning", "language_instruction"]
-        has_state = "observation.state" in pq.read_schema(path).names
-        t = pq.read_table(path, columns=columns + ["observation.state"] * has_state).to_pydict()
+        f = pq.ParquetFile(path)  # the footer is read once, for the schema and the columns
+        has_state = "observation.state" in f.schema_arrow.names
+        t = f.read(columns=columns + ["observation.state"] * has_state).to_pydict()
         acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
         states = np.asarray(t["observation.state"], np.float32) if has_state else \
             [None] * len(acts)

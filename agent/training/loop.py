@@ -174,7 +174,7 @@ class Trainer:
             classes = {n: i + 1 for i, n in enumerate(self.box_names)}
         if self.cfg.state_weight > 0:
             mean, std = state_norm(train)
-        self.batcher.targets = D.AuxTargets(classes, grid, len(self.box_names) if classes else 0,
+        self.batcher.targets = D.AuxTargets(classes, grid, (classes or {}).get(GRIPPER_CLASS, 0),
                                             STATE_DIMS, mean, std)
         self.aux = AuxHeads(self.model_cfg.num_image_tokens, self.model_cfg.vision_width,
                             len(self.box_names), self.cfg.state_weight > 0)
