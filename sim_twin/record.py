@@ -153,21 +153,28 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         records.append(StepRecord(np.asarray(state.ee_pose[:3]), dict(state.objects),
                                   np.asarray(label, float), expert.phase, expert.stage))
 
+    ep = sim.episode
+    camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
+    labeler = Labeler(ep, camera, task.extra.get("target", ""))
+
+    def oracle(step, state, label) -> str:
+        """The expert's trace for the state reached (MOVE from this label alone)."""
+        record = StepRecord(np.asarray(state.ee_pose[:3]), dict(state.objects),
+                            np.asarray(label, float), expert.phase, expert.stage)
+        return labeler.label(records[-1:] + [record], planned_path=True)[-1]
+
     actor = None
     if w.policy is not None:
         from .relabel import PolicyActor
         actor = PolicyActor(w.reasoner, w.policy, task.instruction, seed,
-                            lambda step: render(step)[1])
+                            lambda step: render(step)[1], oracle)
     limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
                          noise=NoiseParams() if job.noise and actor is None else None,
                          observer=observe, actor=actor)
     if not records or (actor is None and not result.success):
         return None
-    ep = sim.episode
-    camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
-    reasoning = Labeler(ep, camera, task.extra.get("target", "")).label(
-        records, planned_path=actor is not None)
+    reasoning = labeler.label(records, planned_path=actor is not None)
     f224 = np.stack(frames224)
     return EpisodeData(
         task=job.task, instruction=task.instruction, seed=seed, images_jpeg=jpegs,
@@ -274,7 +281,8 @@ def policy_spec(args):
         raise ValueError(f"--policy {args.policy}: not a checkpoint directory (no config.json)")
     if args.policy_mode not in SCHEDULERS:
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
-    return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s)
+    return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
+                      args.force_upto)
 
 
 def main(argv=None) -> int:

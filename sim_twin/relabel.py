@@ -24,12 +24,20 @@ class PolicySpec:
     # The rollout's length per stage, simulated seconds: the demonstrations take 13-14 s (65-70
     # steps) a stage; a policy not done by 30 s is stuck, and its labels only repeat.
     stage_s: float = 30.0
+    # A diagnostic, not DAgger: the reasoning up to and including this tag is the expert's
+    # own (written from the privileged state, as the labels are), the model writes the rest
+    # and the action, greedily ("": the model writes everything, through `mode`).
+    force_upto: str = ""
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
             raise ValueError(f"--expert-prob {self.expert_prob}: must be within 0..1")
         if self.stage_s <= 0:
             raise ValueError(f"--stage-s {self.stage_s}: must be positive")
+        from agent.reasoner.ecot import TAGS
+        if self.force_upto and self.force_upto not in TAGS[:-1]:
+            raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
+                             f"{', '.join(TAGS[:-1])}")
 
 
 def load_reasoner(spec: PolicySpec):
@@ -44,8 +52,14 @@ class PolicyActor:
     """`actor(step, state, label)` for `rollout.run_episode`: one episode's policy actions.
     `frame()` renders the step's 224x224 policy image (the recorder's own `observe` reuses it)."""
 
-    def __init__(self, reasoner, spec: PolicySpec, instruction: str, seed: int, frame):
+    def __init__(self, reasoner, spec: PolicySpec, instruction: str, seed: int, frame,
+                 oracle=None):
+        """`oracle(step, state, label)`: the expert's trace text for this step (needed with
+        `spec.force_upto`)."""
+        if spec.force_upto and oracle is None:
+            raise ValueError("force_upto needs the oracle's trace")
         self.reasoner, self.spec, self.instruction, self.frame = reasoner, spec, instruction, frame
+        self.oracle = oracle
         self.rng = np.random.default_rng(seed + 15485863)
         self.policy_steps = 0
         reasoner.reset()
@@ -54,6 +68,37 @@ class PolicyActor:
         image = self.frame(step)  # rendered whoever acts: the recorder writes every frame
         if self.rng.random() < self.spec.expert_prob:
             return label
-        delta, _ = self.reasoner.decide(image, self.instruction, step)
+        if self.spec.force_upto:
+            delta = decide_forced(self.reasoner, image, self.instruction, step,
+                                  self.oracle(step, state, label), self.spec.force_upto)
+        else:
+            delta, _ = self.reasoner.decide(image, self.instruction, step)
         self.policy_steps += 1
         return np.asarray(delta, float)
+
+
+def decide_forced(reasoner, rgb224, instruction: str, step: int, trace_text: str,
+                  upto: str) -> tuple[float, ...]:
+    """The action after `trace_text`'s steps up to and including `upto` (its text tokenised as
+    the training data is: `" " + text`), the model writing the later steps and the action
+    greedily, one step after the other as `ecot` does."""
+    from agent.reasoner import ecot
+    from agent.reasoner.runtime import to_delta
+    from agent.reasoner.schedulers import Observation
+    from agent.reasoner.schedulers.base import Ctx, action_of
+    sched, policy = reasoner.scheduler, reasoner.policy
+    engine = sched.engine
+    ctx = Ctx(sched, Observation(rgb224, instruction, step))
+    given = ecot.parse_trace(trace_text)
+    steps, forcing = [], True
+    for tag in sched.order:
+        if forcing:
+            text = given.get(tag)
+            steps.append((tag, policy.tokenizer.encode(" " + text, add_special_tokens=False)
+                          if text else []))
+            forcing = tag != upto
+            continue
+        result = engine.generate([ctx.request(ctx.ids_upto(steps, tag), tag)])[0]
+        steps.append((tag, ctx.content(result)))
+    result = engine.generate([ctx.request(ctx.ids_upto(steps, ecot.ACTION), ecot.ACTION)])[0]
+    return to_delta(policy, action_of(policy, result.ids))

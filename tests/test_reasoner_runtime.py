@@ -90,3 +90,16 @@ def test_twin_tokenizer_layout():
     assert len(ids) < 150  # a compact ECoT vocabulary
     assert [i for i in ids if i in {v[0] for v in tags.values()}] == [tags[t][0] for t in ecot.LIBERO_ORDER]
     assert ecot.parse_trace(tok.decode(ids)) == ecot.parse_trace(corpus.LIBERO_EXAMPLE)
+
+
+def test_a_short_action_is_filled_with_no_motion():
+    """A model that stops early: the missing dims are the bin of 0, not id 0 (the -1 extreme)."""
+    from types import SimpleNamespace
+    from agent.reasoner.schedulers.base import action_of
+    at = ActionTokenizer(2048)
+    policy = SimpleNamespace(actions=at, eos_id=2)
+    first = at.encode(np.array([0.5, -0.5, 1.0]))
+    ids = action_of(policy, list(first) + [2])
+    assert len(ids) == 7 and ids[:3] == list(first)
+    assert np.allclose(at.decode(ids), [0.5, -0.5, 1.0, 0, 0, 0, 0], atol=2 / 255)
+    assert action_of(policy, list(at.encode(np.full(7, 0.25))) + [2]) == list(at.encode(np.full(7, 0.25)))

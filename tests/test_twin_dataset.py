@@ -190,6 +190,45 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
         assert list(ecot.parse_trace(text).tags) == LABEL_TAGS
 
 
+def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
+    """`--force-upto`: the given trace's steps up to the tag go into the prompt as the training
+    data tokenises them, the model writes the later steps one by one and then the action; the
+    model's own greedy trace, given back whole, gives its own greedy action."""
+    from agent.reasoner.benchframes import synthetic
+    from agent.reasoner.checkpoints import SHIPPED_TWIN
+    from agent.reasoner.runtime import ReasonerSpec, build_reasoner
+    from sim_twin.relabel import PolicySpec, decide_forced
+    reasoner = build_reasoner(ReasonerSpec(model=str(SHIPPED_TWIN), mode="ecot"))
+    frame, instruction = synthetic(1)[0], "put the red cube in the bowl"
+    own, decision = reasoner.decide(frame, instruction, 0)
+    own_text = reasoner.policy_text(decision)
+    engine, prompts = reasoner.scheduler.engine, []
+    real_generate = engine.generate
+
+    def spy(requests):
+        prompts.extend(r.prompt_ids for r in requests)
+        return real_generate(requests)
+
+    engine.generate = spy
+    assert decide_forced(reasoner, frame, instruction, 0, own_text, ecot.GRIPPER) == own
+    assert len(prompts) == 1  # the action only
+    prompts.clear()
+    tok, tags = reasoner.policy.tokenizer, reasoner.policy.tag_ids
+    given = ecot.format_trace([(ecot.TASK, "Lift the green bar."), (ecot.PLAN, "Grasp it, lift it."),
+                               (ecot.VISIBLE, "a green bar [10, 20, 30, 40]")])
+    decide_forced(reasoner, frame, instruction, 0, given, ecot.VISIBLE)
+    later = ecot.BRIDGE_ORDER[ecot.BRIDGE_ORDER.index(ecot.VISIBLE) + 1:]
+    assert len(prompts) == len(later)  # each later reasoning step, then the action
+    forced = list(tags[ecot.VISIBLE]) + tok.encode(" a green bar [10, 20, 30, 40]",
+                                                   add_special_tokens=False)
+    first = list(prompts[0])
+    assert first[-1] == tags[later[0]][0]
+    assert first[-1 - len(forced):-1] == forced
+    assert all(list(p[:len(first)]) == first for p in prompts[1:])  # each extends the last
+    with pytest.raises(ValueError, match="--force-upto"):
+        PolicySpec(str(SHIPPED_TWIN), force_upto="ACTION:")
+
+
 def test_bad_policy_options_name_the_option(tmp_path):
     from agent.reasoner.checkpoints import SHIPPED_TWIN
     base = [sys.executable, "-m", "sim_twin.record", "--suite", "twin-goal", "--episodes", "1",

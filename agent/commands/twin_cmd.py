@@ -74,6 +74,10 @@ def add_policy_arguments(parser) -> None:
                         help="with --policy: the share of steps the expert's action is executed")
     parser.add_argument("--stage-s", type=float, default=PolicySpec.stage_s,
                         help="with --policy: the rollout's length per stage, simulated seconds")
+    parser.add_argument("--force-upto", default=PolicySpec.force_upto, metavar="TAG",
+                        help="with --policy, a diagnostic: the expert's own reasoning up to and "
+                             "including TAG (e.g. 'VISIBLE OBJECTS:'), the policy writes the "
+                             "rest and acts")
 
 
 def _twin_module(name: str):

@@ -110,9 +110,15 @@ class Ctx:
 
 
 def action_of(policy, ids: list[int]) -> list[int]:
-    """The 7 action ids of an ACTION generation (EOS dropped first)."""
+    """The 7 action ids of an ACTION generation (EOS dropped first). A model that stops early
+    (a random one, or a trained one in a context it never saw) has the missing dims filled
+    with the bin of 0: no motion on them, where id 0 would decode to the -1 extreme."""
     from ..actions import action_ids_from_generated
-    ids = list(ids) + [0] * max(0, ACTION_DIM - len(ids))  # a random model may stop early
+    ids = list(ids)
+    while ids and ids[-1] == policy.eos_id:
+        ids.pop()
+    neutral = int(policy.actions.encode(np.zeros(1))[0])
+    ids += [neutral] * max(0, ACTION_DIM - len(ids))
     return action_ids_from_generated(ids, {policy.eos_id})
 
 
