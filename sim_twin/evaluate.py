@@ -27,12 +27,13 @@ class Job:
     seed: int
     noise: bool = False
     physics_hz: int = PHYSICS_HZ
+    turn: bool = True  # ExpertParams.turn
 
 
 def suite_jobs(suite, episodes: int, seed0: int = 0, noise: bool = False,
-               physics_hz: int = PHYSICS_HZ) -> list[Job]:
+               physics_hz: int = PHYSICS_HZ, turn: bool = True) -> list[Job]:
     n = len(suite.tasks)
-    return [Job(suite.name, suite.tasks[i % n].name, seed0 + i, noise, physics_hz)
+    return [Job(suite.name, suite.tasks[i % n].name, seed0 + i, noise, physics_hz, turn)
             for i in range(episodes)]
 
 
@@ -49,14 +50,14 @@ def _model(physics_hz: int):
 
 def run_job(job: Job) -> dict:
     """One episode, no rendering: {suite, task, seed, success, steps, attempts, sim_s, wall_s}."""
-    from .expert import Expert
+    from .expert import Expert, ExpertParams
     from .rollout import NoiseParams, run_episode
     from .sim import TwinSim
     from .tasks import get_task
     started = time.perf_counter()
     task = get_task(job.task)
     sim = TwinSim(_model(job.physics_hz), task, job.seed)
-    result = run_episode(sim, Expert(), max_sim_s=MAX_SIM_S_PER_STAGE * len(task.stages),
+    result = run_episode(sim, Expert(ExpertParams(turn=job.turn)), max_sim_s=MAX_SIM_S_PER_STAGE * len(task.stages),
                          noise=NoiseParams() if job.noise else None)
     return {"suite": job.suite, "task": job.task, "seed": job.seed, "success": result.success,
             "steps": result.policy_steps, "attempts": result.attempts,
@@ -71,10 +72,11 @@ def pool(workers: int):
 
 
 def evaluate(suite_name: str, episodes: int, workers: int = 2, seed0: int = 0,
-             noise: bool = False, progress=None, physics_hz: int = PHYSICS_HZ) -> dict:
+             noise: bool = False, progress=None, physics_hz: int = PHYSICS_HZ,
+             turn: bool = True) -> dict:
     """{"suites": {NAME: {"success_rate", "episodes", "failures": [...], ...}}, "wall_s"}."""
     suites = resolve_suites(suite_name)
-    jobs = [j for s in suites for j in suite_jobs(s, episodes, seed0, noise, physics_hz)]
+    jobs = [j for s in suites for j in suite_jobs(s, episodes, seed0, noise, physics_hz, turn)]
     started = time.perf_counter()
     p = pool(workers)
     try:
@@ -108,12 +110,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise", action="store_true")
     parser.add_argument("--physics-hz", type=int, default=PHYSICS_HZ)
+    from agent.commands.twin_cmd import NO_TURN_HELP
+    parser.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from .serve import choose_gl
     choose_gl()
     report = evaluate(args.suite, args.episodes, args.workers, args.seed, args.noise,
-                      physics_hz=args.physics_hz)
+                      physics_hz=args.physics_hz, turn=not args.no_turn)
     print(json.dumps(report, indent=None if args.json else 2))
     return 0 if all(s["success_rate"] >= 0.95 for s in report["suites"].values()) else 1
 

@@ -39,6 +39,11 @@ class ExpertParams:
     grasp_steps: int = 4  # policy steps to close the hand
     release_steps: int = 3
     missed_width_m: float = 0.01  # the hand closed on nothing: try again
+    # Turn the hand to the object's grasp yaw while approaching (False: keep the ready pose's
+    # yaw throughout). The twin's grasps do not need the turn (the fingers square a cube up as
+    # they close: 48 of 48 solved either way, docs/training.md), and a policy that cannot see
+    # a 10 px cube's yaw cannot learn it: demonstrations without it are easier to imitate.
+    turn: bool = True
 
 
 def yaw_of(quaternion_xyzw) -> float:
@@ -92,7 +97,9 @@ class Expert:
         body, goal_kind, place_body = stages[min(self.stage, len(stages) - 1)]
         obj = np.asarray(state.objects[body], float)
         place = np.asarray(state.objects[place_body], float) if place_body else None
-        if self._yaw is None or self.phase == "approach":
+        if not p.turn:
+            self._yaw = 0.0
+        elif self._yaw is None or self.phase == "approach":
             period = info.get("grasp_period_rad", {}).get(body, math.pi / 2)
             self._yaw = grasp_yaw(yaw_of(obj[3:]) - yaw_of(DOWN_XYZW), period)
         if self.phase == "done":

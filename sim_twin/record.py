@@ -45,10 +45,11 @@ class RecordJob:
     task: str
     seed: int
     noise: bool
+    turn: bool = True  # the expert's ExpertParams.turn
 
 
 def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
-              noise_fraction: float = 0.3) -> list[RecordJob]:
+              noise_fraction: float = 0.3, turn: bool = True) -> list[RecordJob]:
     """`episodes` per suite, interleaved across suites (so a partial run covers all of them)."""
     suites = resolve_suites(suite_name)
     jobs = []
@@ -56,7 +57,7 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
         for s in suites:
             noise = bool(np.random.default_rng(seed0 + i).random() < noise_fraction)
             jobs.append(RecordJob(len(jobs), s.name, s.tasks[i % len(s.tasks)].name, seed0 + i,
-                                  noise))
+                                  noise, turn))
     return jobs
 
 
@@ -120,7 +121,7 @@ def record_job(job: RecordJob) -> tuple[RecordJob, EpisodeData | None, dict]:
 def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     from agent.reasoner.frames import to_rgb224
     from .annotate import Camera, Labeler, StepRecord
-    from .expert import Expert
+    from .expert import Expert, ExpertParams
     from .rollout import NoiseParams, StreamParams, run_episode
     from .scene import CAMERA_FOVY_DEG
     from .sim import TwinSim
@@ -128,7 +129,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     w = _W
     task = get_task(job.task)
     sim = TwinSim(w.model, task, seed)
-    expert = Expert()
+    expert = Expert(ExpertParams(turn=job.turn))
     jpegs, jpegs224, frames224, states, labels, executed, records, phases = ([] for _ in range(8))
 
     last = [None, b"", None]  # the step rendered last: its camera JPEG and its 224 px image
@@ -181,7 +182,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         images_224_jpeg=jpegs224, state=np.stack(states), action=np.stack(labels),
         action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
         image_stats={IMAGE_224_KEY: _image_stats(f224)},
-        extra={"suite": job.suite, "noise": job.noise and actor is None, "attempts": result.attempts,
+        extra={"suite": job.suite, "noise": job.noise and actor is None, "turn": job.turn,
+               "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
                    "policy_steps": actor.policy_steps, "success": result.success}
@@ -202,12 +204,12 @@ def _proprio(state) -> np.ndarray:
 def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,
            height: int = 480, jpeg_quality: int = 90, noise_fraction: float = 0.3,
            seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
-           physics_hz: int = PHYSICS_HZ, policy=None) -> dict:
+           physics_hz: int = PHYSICS_HZ, policy=None, turn: bool = True) -> dict:
     """Records (or resumes recording) the dataset at `out`; returns the throughput report.
     `policy` (a `relabel.PolicySpec`): the episodes are that policy's rollouts, relabelled by the
-    expert (DAgger), instead of the expert's demonstrations."""
+    expert (DAgger), instead of the expert's demonstrations. `turn`: ExpertParams.turn."""
     from .tasks import get_task
-    jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction)
+    jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
     todo = jobs[writer.next_index:]
@@ -298,6 +300,8 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=480)
     from agent.commands.twin_cmd import add_policy_arguments
     add_policy_arguments(parser)
+    from agent.commands.twin_cmd import NO_TURN_HELP
+    parser.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -308,7 +312,7 @@ def main(argv=None) -> int:
     choose_gl()
     report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
                     noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
-                    physics_hz=args.physics_hz, policy=policy)
+                    physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn)
     print(json.dumps(report))
     return 0
 

@@ -218,25 +218,52 @@ def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     assert (patch_labels(with_tcp, {"a bowl": 1}, grid=8) == 2).sum() == 0
 
 
+def test_point_targets_place_each_point_within_its_patch():
+    from agent.training.data import point_targets
+    trace = ecot.format_trace([(ecot.VISIBLE, "a bowl [96, 96, 200, 200], a red cube [130, 130, "
+                                              "140, 140], a red cube [10, 10, 20, 20], a pen "
+                                              "[0, 0, 10, 250]"),
+                               (ecot.GRIPPER, "[40, 230, 10, 10, 12, 12, 14, 14, 16, 16]")])
+    off, mask = point_targets(trace, {"a bowl": 1, "a red cube": 2}, grid=8, gripper_class=3)
+    assert off.shape == (64, 3, 2) and mask.shape == (64, 3)
+    off, mask = off.reshape(8, 8, 3, 2), mask.reshape(8, 8, 3)
+    # 32 px cells: the bowl's centre (148, 148) is in cell (4, 4), 4 px right of and below its
+    # centre (144, 144); the patches around it (3x3) point at it too.
+    assert mask[..., 0].sum() == 9 and mask[3:6, 3:6, 0].all()
+    assert off[4, 4, 0] == pytest.approx([4 / 32, 4 / 32])
+    assert off[3, 5, 0] == pytest.approx([(148 - 176) / 32, (148 - 112) / 32])
+    # Two red cubes: each patch points at the nearer one; their 3x3 neighbourhoods are apart.
+    assert mask[..., 1].sum() == 9 + 4  # the corner cube's neighbourhood is clipped to 2x2
+    assert off[0, 0, 1] == pytest.approx([(15 - 16) / 32, (15 - 16) / 32])
+    assert off[4, 4, 1] == pytest.approx([(135 - 144) / 32, (135 - 144) / 32])
+    # The gripper's pixel (40, 230): cell (row 7, col 1); "a pen" is not a class.
+    assert off[7, 1, 2] == pytest.approx([(40 - 48) / 32, (230 - 240) / 32])
+    assert mask[..., 2].sum() == 6
+    empty_off, empty_mask = point_targets(ecot.format_trace([(ecot.TASK, "x")]), {"a bowl": 1}, 8)
+    assert not empty_mask.any() and not empty_off.any()
+
+
 def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
     from agent.training.cli import run
     from agent.training.report import read_log
-    aux = dict(box_weight=0.5, state_weight=1.0)
+    aux = dict(box_weight=0.5, state_weight=1.0, point_weight=1.0)
     assert run(_args(tiny_data, tmp_path / "a", steps=6, **aux)) == 0
     log = read_log(tmp_path / "a" / "log.jsonl")
     rows = [r for r in log if "loss" in r]
     assert all(r["box_loss"] > 0 and 0 <= r["box_acc"] <= 1 and r["state_loss"] >= 0
-               for r in rows)
-    assert any("val_box_acc" in r and "val_state_loss" in r for r in log)
+               and r["point_loss"] > 0 and r["point_px"] > 0 for r in rows)
+    assert any("val_box_acc" in r and "val_state_loss" in r and "val_point_px" in r for r in log)
     assert run(_args(tiny_data, tmp_path / "b", steps=6, stop_after=3, **aux)) == 0
     assert run(_args(tiny_data, tmp_path / "b", steps=6, resume=True, **aux)) == 0
     resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
-    for key in ("box_loss", "state_loss"):
+    for key in ("box_loss", "state_loss", "point_loss"):
         assert [r[key] for r in resumed] == pytest.approx([r[key] for r in rows], abs=1e-4)
     with pytest.raises(ValueError, match="auxiliary heads differ"):   # resumed without one
         run(_args(tiny_data, tmp_path / "b", steps=8, resume=True, box_weight=0.5))
     with pytest.raises(ValueError, match="shift_px"):
         run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, box_weight=0.5))
+    with pytest.raises(ValueError, match="point_weight > 0 with shift_px"):
+        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, point_weight=0.5))
     with pytest.raises(ValueError, match="state_weight"):
         run(_args(tiny_data, tmp_path / "d", steps=1, state_weight=-1.0))
 

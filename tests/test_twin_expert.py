@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from agent.bus.messages import Frame, Instruction
-from sim_twin.expert import Expert, grasp_yaw
+from sim_twin.expert import Expert, ExpertParams, grasp_yaw
 from sim_twin.expert_worker import ExpertPolicy
 from sim_twin.rollout import run_episode
 from sim_twin.scene import build_model
@@ -58,6 +58,19 @@ def test_grasp_yaw_folds_to_a_quarter_turn():
     assert grasp_yaw(0.0) == pytest.approx(0.0)
     assert grasp_yaw(np.pi / 2 + 0.1) == pytest.approx(0.1)
     assert abs(grasp_yaw(-1.3)) <= np.pi / 4
+
+
+def test_the_expert_that_never_turns_still_solves_and_keeps_its_yaw(model):
+    """ExpertParams(turn=False): the hand keeps the ready pose's yaw (no rotation asked for on
+    any step) and the grasp still holds; the turning expert does turn on the same layout."""
+    rotations = {}
+    for turn in (True, False):
+        sim, seen = TwinSim(model, TASKS["pick_place_cube"], 4), []
+        result = run_episode(sim, Expert(ExpertParams(turn=turn)), max_sim_s=30.0,
+                             observer=lambda step, state, label, executed: seen.append(label))
+        assert result.success, turn
+        rotations[turn] = np.abs(np.array(seen)[:, 3:6]).max()
+    assert rotations[True] > 0.05 and rotations[False] < 0.02
 
 
 def test_expert_actions_are_bounded(model):

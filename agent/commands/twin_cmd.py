@@ -27,6 +27,7 @@ def add_commands(sub) -> None:
     ev.add_argument("--workers", type=int, default=workers)
     ev.add_argument("--seed", type=int, default=0, help="seed of each suite's first episode")
     ev.add_argument("--noise", action="store_true", help="with noise injection")
+    ev.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=_eval_expert)
     rec = tsub.add_parser("record", help="record ECoT-annotated demonstrations (LeRobot v2.1 "
@@ -43,6 +44,7 @@ def add_commands(sub) -> None:
     rec.add_argument("--name", default="twin_demos", help="the dataset's key in the statistics")
     rec.add_argument("--physics-hz", type=int, default=500,
                      help="physics rate while recording (the twin serves at 1000)")
+    rec.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     rec.add_argument("--no-progress", action="store_true")
     add_policy_arguments(rec)
     rec.set_defaults(func=_record)
@@ -60,6 +62,10 @@ def add_commands(sub) -> None:
     from ..training.cli import run as run_train
     add_train_arguments(train)
     train.set_defaults(func=run_train)
+
+
+NO_TURN_HELP = ("the expert keeps the ready pose's yaw instead of turning the hand to the "
+                "object's (sim_twin.expert.ExpertParams.turn)")
 
 
 def add_policy_arguments(parser) -> None:
@@ -119,7 +125,7 @@ def _eval_expert(args) -> int:
     _known_suite(args.suite)
     _twin_module("serve").choose_gl()
     report = _twin_module("evaluate").evaluate(args.suite, args.episodes, args.workers,
-                                               args.seed, args.noise)
+                                               args.seed, args.noise, turn=not args.no_turn)
     if args.json:
         print(json.dumps(report))
     else:
@@ -140,7 +146,7 @@ def _record(args) -> int:
     report = _twin_module("record").record(
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
-        physics_hz=args.physics_hz, policy=policy)
+        physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "

@@ -5,6 +5,11 @@ than remember each layout's trace. Neither is part of the exported checkpoint.
 - the box head (`box_weight`): per image token, a linear classifier of which object's VISIBLE
   OBJECTS box covers that patch, or whether the gripper's pixel (GRIPPER POSITION's first point)
   is in it (`data.patch_labels`), 0 for none;
+- the point head (`point_weight`): per image token, for each of the box head's classes near it
+  (within one patch), where that object's box centre, or the gripper's pixel, is from the
+  token's centre, in patches (`data.point_targets`; smooth L1). A class per patch places a
+  10 px cube to a 32 px cell, 20 px off as text (docs/training.md); this asks the tower for a
+  fraction of a cell, which is what a grasp needs;
 - the state head (`state_weight`): one linear map from all the image tokens to the TCP's
   position (x, y, z in the base frame, `observation.state`) and the gripper's opening,
   standardised with the training episodes' mean and spread. The reasoning's MOVE REASONING (is
@@ -19,6 +24,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .data import BOX_IMAGE_PX
+
 GRIPPER_CLASS = "the gripper"     # the box head's class for the TCP's pixel
 STATE_DIMS = (0, 1, 2, 6)         # observation.state: x, y, z (m), gripper opening (0..1)
 
@@ -30,13 +37,16 @@ def state_norm(episodes) -> tuple[np.ndarray, np.ndarray]:
 
 
 class AuxHeads(torch.nn.Module):
-    def __init__(self, n_tokens: int, width: int, n_box_classes: int, state: bool):
+    def __init__(self, n_tokens: int, width: int, n_box_classes: int, state: bool,
+                 points: bool = False, box: bool = True):
         super().__init__()
-        self.box = torch.nn.Linear(width, n_box_classes + 1) if n_box_classes else None
+        self.box = torch.nn.Linear(width, n_box_classes + 1) if box and n_box_classes else None
         self.state = torch.nn.Linear(n_tokens * width, len(STATE_DIMS)) if state else None
+        self.points = torch.nn.Linear(width, 2 * n_box_classes) if points and n_box_classes else None
 
     def losses(self, tokens: torch.Tensor, batch: dict) -> dict[str, torch.Tensor | float]:
-        """{"box_loss", "box_acc" (on the patches that hold something), "state_loss" (mean
+        """{"box_loss", "box_acc" (on the patches that hold something), "point_loss",
+        "point_px" (the mean error of an offset, in the labels' pixels), "state_loss" (mean
         squared error in standard deviations)} for the heads there are."""
         tokens = tokens.float()
         out: dict = {}
@@ -47,6 +57,14 @@ class AuxHeads(torch.nn.Module):
             hit = labels > 0
             out["box_acc"] = float((logits.argmax(-1)[hit] == labels[hit]).float().mean()) \
                 if hit.any() else 0.0
+        if self.points is not None:
+            pred = self.points(tokens).reshape(*tokens.shape[:2], -1, 2)
+            mask = batch["point_mask"]
+            err = (pred - batch["points"])[mask]
+            out["point_loss"] = F.smooth_l1_loss(err, torch.zeros_like(err), beta=0.1) \
+                if mask.any() else pred.sum() * 0.0
+            out["point_px"] = float(err.detach().abs().mean()) * BOX_IMAGE_PX / tokens.shape[1] ** 0.5 \
+                if mask.any() else 0.0
         if self.state is not None:
             pred = self.state(tokens.reshape(tokens.shape[0], -1))
             out["state_loss"] = F.mse_loss(pred, batch["state"])

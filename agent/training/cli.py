@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box-weight", type=float, default=TrainConfig.box_weight,
                    help="auxiliary box loss: the vision tower's tokens classify which object's "
                         "VISIBLE OBJECTS box, or the gripper's pixel, covers each patch (0: off)")
+    p.add_argument("--point-weight", type=float, default=TrainConfig.point_weight,
+                   help="auxiliary point loss: each image token regresses where the objects' box "
+                        "centres and the gripper's pixel near it are, to a fraction of a patch "
+                        "(0: off)")
     p.add_argument("--state-weight", type=float, default=TrainConfig.state_weight,
                    help="auxiliary state loss: the vision tower's tokens regress the TCP's "
                         "position and the gripper's opening (0: off)")

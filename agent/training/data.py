@@ -166,6 +166,35 @@ def patch_labels(reasoning: str, classes: dict[str, int], grid: int,
     return out.reshape(-1)
 
 
+def point_targets(reasoning: str, classes: dict[str, int], grid: int,
+                  gripper_class: int = 0, radius_cells: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets [grid * grid, K, 2] float32, mask [grid * grid, K] bool), K = the classes: for
+    each patch within `radius_cells` (Chebyshev) of a point of class k (k - 1 in the arrays:
+    an object's box centre, or the gripper's pixel, GRIPPER POSITION's first point), where that
+    point is from the patch's centre, in cells (x, y). A name that appears twice is the nearer
+    one to each patch. The head that regresses these has to place things to a fraction of a
+    patch, which a class per patch (`patch_labels`) cannot ask of the tower."""
+    k = max([*classes.values(), gripper_class])
+    offsets = np.zeros((grid * grid, k, 2), np.float32)
+    best = np.full((grid * grid, k), np.inf)
+    cell = BOX_IMAGE_PX / grid
+    trace = ecot.parse_trace(reasoning)
+    points = [(classes[n], ((x1 + x2) / 2, (y1 + y2) / 2))
+              for n, (x1, y1, x2, y2) in ecot.parse_boxes(trace.get(ecot.VISIBLE)) if n in classes]
+    grip = ecot.parse_gripper(trace.get(ecot.GRIPPER))
+    if gripper_class and grip:
+        points.append((gripper_class, tuple(float(v) for v in grip[0])))
+    rows, cols = np.divmod(np.arange(grid * grid), grid)
+    centres = np.stack([(cols + 0.5) * cell, (rows + 0.5) * cell], 1)
+    for c, (x, y) in points:
+        d = (np.array([x, y]) - centres) / cell
+        near = np.abs(d).max(1) <= radius_cells + 0.5
+        dist = np.hypot(d[:, 0], d[:, 1])
+        take = near & (dist < best[:, c - 1])
+        offsets[take, c - 1], best[take, c - 1] = d[take], dist[take]
+    return offsets, np.isfinite(best)
+
+
 class Encoder:
     """Builds (ids, labels, groups) for one step; caches the per-text encodings."""
 
@@ -224,13 +253,15 @@ def decode_image(blob: bytes) -> np.ndarray:
 class AuxTargets:
     """What `collate` adds for the auxiliary heads: patch labels when `box_classes` (with the
     gripper's pixel as `gripper_class` when non-zero), the standardised state when
-    `state_mean` is given (over `state_dims` of observation.state)."""
+    `state_mean` is given (over `state_dims` of observation.state), each class's point offsets
+    when `points`."""
     box_classes: dict | None = None
     grid: int = 0
     gripper_class: int = 0
     state_dims: tuple[int, ...] = ()
     state_mean: np.ndarray | None = None
     state_std: np.ndarray | None = None
+    points: bool = False  # with box_classes: each class's point offsets (`point_targets`)
 
 
 class Batcher:
@@ -345,6 +376,11 @@ def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None
         batch["patch_labels"] = torch.from_numpy(np.stack(
             [patch_labels(step.reasoning, t.box_classes, t.grid, t.gripper_class)
              for step, _ in items]))
+    if t.box_classes and t.points:
+        pts = [point_targets(step.reasoning, t.box_classes, t.grid, t.gripper_class)
+               for step, _ in items]
+        batch["points"] = torch.from_numpy(np.stack([o for o, _ in pts]))
+        batch["point_mask"] = torch.from_numpy(np.stack([m for _, m in pts]))
     if t.state_mean is not None:
         if any(step.state is None for step, _ in items):
             raise ValueError("the state head needs observation.state in every recorded step")

@@ -62,6 +62,9 @@ class TrainConfig:
                                  # pixel, covers each patch (data.patch_labels; aux.py)
     state_weight: float = 0.0    # weight of the auxiliary state loss: a linear map from the image
                                  # tokens to the TCP's position and the gripper's opening (aux.py)
+    point_weight: float = 0.0    # weight of the auxiliary point loss: per image token, where each
+                                 # nearby object's box centre and the gripper's pixel are, to a
+                                 # fraction of a patch (data.point_targets; aux.py)
                                  # Both heads are training-only, not in the checkpoint.
 
 
@@ -140,10 +143,10 @@ class Trainer:
         self.model = TwinPolicy(self.model_cfg).train()
         self.aux, self.box_names, self._vision_out = None, [], {}
         self.last_aux: dict[str, float] = {}  # the last step's auxiliary losses (aux.AuxHeads)
-        for key in ("box_weight", "state_weight"):
+        for key in ("box_weight", "state_weight", "point_weight"):
             if not getattr(cfg, key) >= 0:
                 raise ValueError(f"{key} = {getattr(cfg, key)}: a loss weight is >= 0 (0: off)")
-        if cfg.box_weight > 0 or cfg.state_weight > 0:
+        if cfg.box_weight > 0 or cfg.state_weight > 0 or cfg.point_weight > 0:
             self._init_aux(train)
         self.init_parts: list[str] = []
         if cfg.init_from:
@@ -161,23 +164,26 @@ class Trainer:
 
     def _init_aux(self, train) -> None:
         from .aux import GRIPPER_CLASS, STATE_DIMS, AuxHeads, state_norm
-        if self.cfg.box_weight > 0 and self.cfg.shift_px and not self.cfg.shift_labels:
-            raise ValueError("box_weight > 0 with shift_px > 0: the boxes are the unshifted "
-                             "image's; set one of them to 0, or move the labels with the image "
-                             "(--shift-labels)")
+        for key in ("box_weight", "point_weight"):
+            if getattr(self.cfg, key) > 0 and self.cfg.shift_px and not self.cfg.shift_labels:
+                raise ValueError(f"{key} > 0 with shift_px > 0: the boxes are the unshifted "
+                                 "image's; set one of them to 0, or move the labels with the "
+                                 "image (--shift-labels)")
         grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
         classes, mean, std = None, None, None
-        if self.cfg.box_weight > 0:
+        if self.cfg.box_weight > 0 or self.cfg.point_weight > 0:
             self.box_names = D.object_names(train) + [GRIPPER_CLASS]
             if len(self.box_names) == 1:
-                raise ValueError("box_weight > 0, but no VISIBLE OBJECTS box in the demonstrations")
+                raise ValueError("box_weight or point_weight > 0, but no VISIBLE OBJECTS box in "
+                                 "the demonstrations")
             classes = {n: i + 1 for i, n in enumerate(self.box_names)}
         if self.cfg.state_weight > 0:
             mean, std = state_norm(train)
         self.batcher.targets = D.AuxTargets(classes, grid, (classes or {}).get(GRIPPER_CLASS, 0),
-                                            STATE_DIMS, mean, std)
+                                            STATE_DIMS, mean, std, self.cfg.point_weight > 0)
         self.aux = AuxHeads(self.model_cfg.num_image_tokens, self.model_cfg.vision_width,
-                            len(self.box_names), self.cfg.state_weight > 0)
+                            len(self.box_names), self.cfg.state_weight > 0,
+                            points=self.cfg.point_weight > 0, box=self.cfg.box_weight > 0)
         self.model.vision.register_forward_hook(
             lambda _m, _i, out: self._vision_out.__setitem__("tokens", out))
 
@@ -186,6 +192,7 @@ class Trainer:
         forward."""
         parts = self.aux.losses(self._vision_out.pop("tokens"), batch)
         total = sum(w * parts[k] for k, w in (("box_loss", self.cfg.box_weight),
+                                              ("point_loss", self.cfg.point_weight),
                                               ("state_loss", self.cfg.state_weight)) if k in parts)
         return total, {k: float(v.detach()) if hasattr(v, "detach") else v
                        for k, v in parts.items()}
@@ -237,7 +244,8 @@ class Trainer:
         mine = sorted(self.aux.state_dict()) if self.aux is not None else []
         if sorted(state.get("aux", {})) != mine or state.get("box_names", []) != self.box_names:
             raise ValueError(f"{path}: its auxiliary heads differ from this run's (resume with "
-                             "the same --data, --box-weight and --state-weight as the first start)")
+                             "the same --data, --box-weight, --point-weight and --state-weight "
+                             "as the first start)")
         if self.aux is not None:
             self.aux.load_state_dict(state["aux"])
         self.opt.load_state_dict(state["opt"])
