@@ -133,10 +133,15 @@ class Expert:
             if self._reached(ee, above_obj):
                 self._advance("descend")
             return above_obj, 1.0
+        # A phase reached on this step acts as the next phase at once (the hand closes on the
+        # step it reaches the object, opens on the step it reaches the release point): a step
+        # at the object labelled "still open" would be a state a policy without memory never
+        # leaves (`agent.training.data.gripper_by_phase` mends the recordings made before).
         if phase == "descend":
-            if self._reached(ee, at_obj):
-                self._advance("grasp")
-            return at_obj, 1.0
+            if not self._reached(ee, at_obj):
+                return at_obj, 1.0
+            self._advance("grasp")
+            phase = "grasp"
         if phase == "grasp":
             self._count += 1
             if self._count > p.grasp_steps:
@@ -163,10 +168,11 @@ class Expert:
                 self._advance("lower")
             return above_place, 0.0
         if phase == "lower":
-            if self._reached(ee, release):
-                self._advance("release")
-                self._opened_at = offset  # the retreat leaves from where the hand opened
-            return release, 0.0
+            if not self._reached(ee, release):
+                return release, 0.0
+            self._advance("release")
+            self._opened_at = offset  # the retreat leaves from where the hand opened
+            phase = "release"
         hold = np.r_[t.place[:2], t.release_z_m(p)] + self._opened_at
         if phase == "release":
             self._count += 1

@@ -218,6 +218,17 @@ def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     assert (patch_labels(with_tcp, {"a bowl": 1}, grid=8) == 2).sum() == 0
 
 
+def test_recorded_grasp_and_release_steps_get_the_phase_s_gripper():
+    from agent.training.data import gripper_by_phase
+    acts = np.zeros((6, 7), np.float32)
+    acts[:, 6] = [1, 1, 0, 0, 0, 0]
+    phases = ["descend", "grasp", "grasp", "lower", "release", "release"]
+    out = gripper_by_phase(acts, phases)
+    assert out[:, 6].tolist() == [1, 0, 0, 0, 1, 1]
+    assert acts[1, 6] == 1  # the input is left as it was
+    assert np.array_equal(out[:, :6], acts[:, :6])
+
+
 def test_point_targets_place_each_point_within_its_patch():
     from agent.training.data import point_targets
     trace = ecot.format_trace([(ecot.VISIBLE, "a bowl [96, 96, 200, 200], a red cube [130, 130, "

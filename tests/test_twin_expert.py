@@ -73,6 +73,23 @@ def test_the_expert_that_never_turns_still_solves_and_keeps_its_yaw(model):
     assert rotations[True] > 0.05 and rotations[False] < 0.02
 
 
+def test_the_hand_closes_on_the_step_the_expert_reaches_the_object(model):
+    """No step is recorded in `grasp` with the hand still open, nor in `release` still closed:
+    the step that reaches the object closes it (a policy at the object would otherwise see
+    both labels for the same picture)."""
+    sim, expert, seen = TwinSim(model, TASKS["pick_place_cube"], 2), Expert(), []
+    result = run_episode(sim, expert, max_sim_s=30.0,
+                         observer=lambda step, state, label, executed:
+                         seen.append((expert.phase, label[6])))
+    assert result.success
+    phases = [ph for ph, _ in seen]
+    assert "grasp" in phases and "release" in phases
+    assert all(g == 0.0 for ph, g in seen if ph == "grasp")
+    assert all(g == 1.0 for ph, g in seen if ph == "release")
+    first = phases.index("grasp")
+    assert seen[first - 1] == ("descend", 1.0)  # open until the step that reaches it
+
+
 def test_expert_actions_are_bounded(model):
     sim = TwinSim(model, TASKS["pick_place_cube"], 2)
     action = Expert().act(twin_state(sim))

@@ -52,6 +52,23 @@ class Step:
     state: np.ndarray | None = None  # (7,) observation.state: TCP x, y, z (m), rpy, gripper
 
 
+PHASE_KEY = "expert.phase"  # the recorder's column: the expert's phase after each step's act
+
+
+def gripper_by_phase(actions: np.ndarray, phases) -> np.ndarray:
+    """The gripper label of a step whose recorded phase is `grasp` is closed, of one whose
+    phase is `release` open. The expert advances on the step it reaches the object (or the
+    release point) and still returns the old phase's gripper on that step, so the recording
+    has one "at the object, fingers open, reasoning says close" step labelled open for every
+    one labelled closed: to a policy without memory that is a fixed point it never leaves (in
+    closed loop it sat at the cube, its trace saying "close gripper", its action open)."""
+    out = actions.copy()
+    phase = np.asarray(phases)
+    out[phase == "grasp", 6] = 0.0
+    out[phase == "release", 6] = 1.0
+    return out
+
+
 def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
     q01, q99 = np.asarray(stats["q01"]), np.asarray(stats["q99"])
     mask = np.asarray(stats["mask"], bool)
@@ -116,9 +133,13 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
     for ei, path in enumerate(paths):
         columns = [IMAGE_KEY, "action", "reasoning", "language_instruction"]
         f = pq.ParquetFile(path)  # the footer is read once, for the schema and the columns
-        has_state = "observation.state" in f.schema_arrow.names
-        t = f.read(columns=columns + ["observation.state"] * has_state).to_pydict()
+        names = f.schema_arrow.names
+        has_state, has_phase = "observation.state" in names, PHASE_KEY in names
+        t = f.read(columns=columns + ["observation.state"] * has_state
+                   + [PHASE_KEY] * has_phase).to_pydict()
         acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
+        if has_phase:
+            acts = gripper_by_phase(acts, t[PHASE_KEY])
         states = np.asarray(t["observation.state"], np.float32) if has_state else \
             [None] * len(acts)
         episodes.append([Step(ei, i, img["bytes"], instr, reas, acts[i], states[i])
