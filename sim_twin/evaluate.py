@@ -57,7 +57,8 @@ def run_job(job: Job) -> dict:
     started = time.perf_counter()
     task = get_task(job.task)
     sim = TwinSim(_model(job.physics_hz), task, job.seed)
-    result = run_episode(sim, Expert(ExpertParams(turn=job.turn)), max_sim_s=MAX_SIM_S_PER_STAGE * len(task.stages),
+    result = run_episode(sim, Expert(ExpertParams(turn=job.turn)),
+                         max_sim_s=MAX_SIM_S_PER_STAGE * len(task.stages),
                          noise=NoiseParams() if job.noise else None)
     return {"suite": job.suite, "task": job.task, "seed": job.seed, "success": result.success,
             "steps": result.policy_steps, "attempts": result.attempts,

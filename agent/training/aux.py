@@ -61,10 +61,10 @@ class AuxHeads(torch.nn.Module):
             pred = self.points(tokens).reshape(*tokens.shape[:2], -1, 2)
             mask = batch["point_mask"]
             err = (pred - batch["points"])[mask]
+            cell_px = BOX_IMAGE_PX / tokens.shape[1] ** 0.5
             out["point_loss"] = F.smooth_l1_loss(err, torch.zeros_like(err), beta=0.1) \
                 if mask.any() else pred.sum() * 0.0
-            out["point_px"] = float(err.detach().abs().mean()) * BOX_IMAGE_PX / tokens.shape[1] ** 0.5 \
-                if mask.any() else 0.0
+            out["point_px"] = float(err.detach().abs().mean()) * cell_px if mask.any() else 0.0
         if self.state is not None:
             pred = self.state(tokens.reshape(tokens.shape[0], -1))
             out["state_loss"] = F.mse_loss(pred, batch["state"])

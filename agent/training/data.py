@@ -117,7 +117,8 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
                ) -> tuple[list[list[Step]], dict]:
     """Every complete episode's steps (images kept as JPEG bytes) and dataset_statistics.json;
     `indices`: only those episodes (negative: from the end); `stats`: normalise with these
-    statistics instead of the directory's own."""
+    statistics instead of the directory's own. Recorded grasp and release steps get their
+    phase's gripper (`gripper_by_phase`)."""
     import pyarrow.parquet as pq
     root = Path(root)
     if stats is None:
