@@ -85,20 +85,13 @@ def decide_forced(reasoner, rgb224, instruction: str, step: int, trace_text: str
     from agent.reasoner import ecot
     from agent.reasoner.runtime import to_delta
     from agent.reasoner.schedulers import Observation
-    from agent.reasoner.schedulers.base import Ctx, action_of
+    from agent.reasoner.schedulers.base import Ctx
+    from agent.reasoner.schedulers.sequential import run_action, run_steps
     sched, policy = reasoner.scheduler, reasoner.policy
-    engine = sched.engine
     ctx = Ctx(sched, Observation(rgb224, instruction, step))
     given = ecot.parse_trace(trace_text)
-    steps, forcing = [], True
-    for tag in sched.order:
-        if forcing:
-            text = given.get(tag)
-            steps.append((tag, policy.tokenizer.encode(" " + text, add_special_tokens=False)
-                          if text else []))
-            forcing = tag != upto
-            continue
-        result = engine.generate([ctx.request(ctx.ids_upto(steps, tag), tag)])[0]
-        steps.append((tag, ctx.content(result)))
-    result = engine.generate([ctx.request(ctx.ids_upto(steps, ecot.ACTION), ecot.ACTION)])[0]
-    return to_delta(policy, action_of(policy, result.ids))
+    order = list(sched.order)
+    keep = {tag: policy.tokenizer.encode(" " + given.get(tag), add_special_tokens=False)
+            if given.get(tag) else [] for tag in order[:order.index(upto) + 1]}
+    steps = run_steps(ctx, order, [], [], keep)
+    return to_delta(policy, run_action(ctx, steps, []))

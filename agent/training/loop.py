@@ -65,7 +65,7 @@ class TrainConfig:
     point_weight: float = 0.0    # weight of the auxiliary point loss: per image token, where each
                                  # nearby object's box centre and the gripper's pixel are, to a
                                  # fraction of a patch (data.point_targets; aux.py)
-                                 # Both heads are training-only, not in the checkpoint.
+                                 # The heads are training-only, not in the checkpoint.
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
