@@ -21,6 +21,9 @@ from safety.rotation import compose_rotvec, quat_from_rotvec, rotvec_between
 
 # The TCP pointing down, x forward (the ready pose's orientation).
 DOWN_XYZW = np.array([1.0, 0.0, 0.0, 0.0])
+# Expert.sync: an arm over the object within this (horizontally), below the hover point, goes
+# straight down rather than back up to the hover point.
+SYNC_DESCEND_XY_M = 0.012
 PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "done")
 
 
@@ -89,6 +92,48 @@ class Expert:
     def reset(self) -> None:
         self.phase, self.stage, self._count, self._yaw, self.attempts = "approach", 0, 0, None, 0
         self._opened_at = np.zeros(3)
+
+    def sync(self, state: TwinState) -> None:
+        """Reads the stage and the phase from the state where the phase machine has lost them:
+        the arm was driven by someone else (a policy being relabelled, DAgger), so it may hold
+        the object without having passed the hover point, have placed it without the lowering,
+        or have dropped it. A no-op on the expert's own path (the machine already agrees) and
+        on states without `held`/`stages_done` in their info (`services.twin_state` adds them).
+        """
+        info = state.info
+        done, held = info.get("stages_done"), info.get("held")
+        if done is None or held is None:
+            return
+        stages = stages_of(info)
+        first_open = next((i for i, d in enumerate(done) if not d), len(stages))
+        ee = np.asarray(state.ee_pose, float)
+        if first_open != self.stage and not (first_open == self.stage + 1
+                                             and self.phase in ("release", "retreat")):
+            if first_open >= len(stages):
+                self.stage = len(stages) - 1
+                self._advance("done")
+                return
+            if first_open > self.stage:  # placed without the machine: leave upwards
+                body = stages[self.stage][0]
+                self._opened_at = ee[:3] - np.asarray(state.objects[body][:3], float)
+                self._advance("retreat")
+                return
+            self.stage = first_open  # an earlier stage undone: start it again
+            self._advance("approach")
+        if self.phase in ("release", "retreat", "done"):
+            return
+        body = stages[self.stage][0]
+        obj = np.asarray(state.objects[body], float)
+        if held.get(body, False):
+            if self.phase in ("approach", "descend"):
+                self._advance("lift" if ee[2] < self.params.lift_z_m - 0.03 else "carry")
+            return
+        if self.phase in ("lift", "carry", "lower"):  # dropped, or never held
+            self.attempts += 1
+            self._advance("approach")
+        if (self.phase == "approach" and ee[2] < obj[2] + self.params.hover_m
+                and np.linalg.norm(ee[:2] - obj[:2]) < SYNC_DESCEND_XY_M):
+            self._advance("descend")  # already over it, below the hover point: go down
 
     def act(self, state: TwinState) -> np.ndarray:
         p, info = self.params, state.info

@@ -77,13 +77,14 @@ class Rollout:
 
 def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
                 params: StreamParams = StreamParams(), noise: NoiseParams | None = None,
-                observer=None, actor=None) -> Rollout:
+                observer=None, actor=None, sync: bool = False) -> Rollout:
     """Runs one episode from the sim's current layout until success or `max_sim_s`.
 
     `observer(step, state, label, executed)` is called at every policy step, before the action
     is applied (the recorder renders the frame there); not at the final, successful state.
     `actor(step, state, label)`: the action to execute instead of the expert's label (a policy
-    being relabelled by the expert, DAgger-style); the label is still the expert's."""
+    being relabelled by the expert, DAgger-style); the label is still the expert's, its phase
+    read from the state each step (`Expert.sync`; `sync=True` does that without an actor)."""
     expert.reset()
     perturb = Perturber(noise, sim.seed) if noise is not None else None
     perturbed = 0
@@ -101,6 +102,8 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
             if state.success:
                 return Rollout(True, tick // ticks_per_action, sim.data.time - t0, refused,
                                expert.attempts, perturbed)
+            if actor is not None or sync:
+                expert.sync(state)  # someone else drives: the machine's phase may be stale
             label = expert.act(state)
             if actor is not None:
                 action = actor(tick // ticks_per_action, state, label)  # `label` if the expert acts

@@ -16,6 +16,7 @@ from agent.config import CameraConfig
 from .camera import camera_info
 from .node import deferred_reply
 from .gripper import EPSILON_M
+from .layout import stage_done
 from .machine import ArmMachine
 from .objects import BOWL_RADIUS_M, BOWL_WALL_HEIGHT_M, CUBE_HALF_M, PLATE_HALF_HEIGHT_M, spec
 from .sim import TwinSim
@@ -32,6 +33,7 @@ def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
     r = sim.reading()
     task, episode = sim.task, sim.episode
     first = episode.stages[0]
+    objects = sim.object_poses()
     bodies = sorted({b for s in episode.stages for b in (s.object, s.place) if b})
     info = {"instruction": task.instruction, "seed": sim.seed, "object": first.object,
             "place": first.place, "cube_half_m": CUBE_HALF_M, "bowl_radius_m": BOWL_RADIUS_M,
@@ -41,13 +43,18 @@ def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
             "stages": [[s.object, s.goal, s.place] for s in episode.stages],
             "half_height_m": {b: spec(b).half_height_m for b in bodies},
             "grasp_period_rad": {b: spec(b).grasp_period_rad for b in bodies},
-            "names": dict(episode.names)}
+            "names": dict(episode.names),
+            # What the policy's own states need for relabelling (`Expert.sync`): which bodies
+            # are in the hand, and which stages' goals hold now.
+            "held": {b: sim.held(b) for b in bodies},
+            "stages_done": [stage_done(s, objects, sim.object_speed, sim.held)
+                            for s in episode.stages]}
     info.update(extra or {})
     return TwinState(
         t_sim_s=r.time_s, t_mono_ns=time.monotonic_ns(), episode_id=sim.episode_id,
         task=task.name, ee_pose=tuple(float(v) for v in r.pose),
         gripper_width_m=float(r.gripper.width_m),
-        objects={k: [float(v) for v in p] for k, p in sim.object_poses().items()},
+        objects={k: [float(v) for v in p] for k, p in objects.items()},
         success=sim.success(), info=info)
 
 

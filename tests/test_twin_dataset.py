@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+import torch._dynamo  # noqa: F401  before any EGL context: its import of triton crashes after one
 
 from agent.reasoner import ecot
 from sim_twin import dataset

@@ -2,6 +2,7 @@
 decisions."""
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -130,3 +131,51 @@ def test_reset_requests(payload, error):
     else:
         with pytest.raises(ValueError, match=error):
             parse_reset(payload, "pick_place_cube")
+
+
+def test_a_relabelling_expert_follows_an_arm_that_skips_its_hover_point(model):
+    """DAgger: a driver that comes down to 3 cm over the cube (never the labeller's 10 cm
+    hover point) grasps and places it; the labeller reads its phase from the state each step
+    (`Expert.sync`), so while the cube is in the hand it labels the hand closed and carries,
+    instead of "open, up to the hover point" from a stale `approach`."""
+    sim = TwinSim(model, TASKS["pick_place_cube"], 3)
+    driver, labeller = Expert(ExpertParams(hover_m=0.03, turn=False)), Expert(ExpertParams(turn=False))
+    driver.reset()
+    seen = []
+
+    def drive(step, state, label):
+        held = state.info["held"][state.info["object"]]
+        seen.append((held, labeller.phase, label[6]))
+        return driver.act(state)
+
+    result = run_episode(sim, labeller, max_sim_s=30.0, actor=drive)
+    assert result.success
+    held_steps = [(ph, g) for held, ph, g in seen if held]
+    assert len(held_steps) > 5
+    assert {ph for ph, _ in held_steps} <= {"grasp", "lift", "carry", "lower", "release"}
+    assert {"lift", "carry", "lower"} <= {ph for ph, _ in held_steps}
+    assert all(g == (1.0 if ph == "release" else 0.0) for ph, g in held_steps)
+
+
+def test_sync_reads_drops_and_placements_from_the_state(model):
+    sim = TwinSim(model, TASKS["pick_place_cube"], 3)
+    state = twin_state(sim)
+    cube = state.info["object"]
+    assert state.info["held"][cube] is False and state.info["stages_done"] == [False]
+
+    def with_info(**kw):
+        return replace(state, info={**state.info, **kw})
+
+    expert = Expert()
+    expert.sync(state)
+    assert expert.phase == "approach"  # the ready pose: nothing to read
+    expert.sync(with_info(held={**state.info["held"], cube: True}))
+    assert expert.phase == "carry"  # held, high up: carry it (the ready pose is above the lift)
+    expert.sync(state)
+    assert expert.phase == "approach" and expert.attempts == 1  # dropped: go back for it
+    expert.sync(with_info(stages_done=[True]))
+    assert expert.phase == "done"
+    legacy = Expert()
+    legacy.phase = "carry"
+    legacy.sync(replace(state, info={k: v for k, v in state.info.items() if k != "held"}))
+    assert legacy.phase == "carry"  # states without the keys: left alone

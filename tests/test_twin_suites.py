@@ -107,13 +107,17 @@ def test_reset_takes_a_suite_task_id():
     assert task == "twin-long/stack_then_bowl" and seed == 2
 
 
-@pytest.mark.parametrize("name,seed,noise", [("twin-object/bar_bowl", 1, False),
-                                             ("twin-goal/stack_blue_red", 2, True),
-                                             ("twin-long/bowl_then_lift", 3, False)])
-def test_expert_solves_each_kind_of_task(fast_model, name, seed, noise):
+@pytest.mark.parametrize("name,seed,noise,sync", [("twin-object/bar_bowl", 1, False, False),
+                                                  ("twin-goal/stack_blue_red", 2, True, False),
+                                                  ("twin-long/bowl_then_lift", 3, False, False),
+                                                  ("twin-goal/stack_blue_red", 2, True, True),
+                                                  ("twin-long/bowl_then_lift", 3, False, True)])
+def test_expert_solves_each_kind_of_task(fast_model, name, seed, noise, sync):
+    """`sync`: the phase read from the state every step, as when it relabels a policy's
+    rollout; on the expert's own path it must change nothing that matters."""
     sim = TwinSim(fast_model, TASKS[name], seed)
     result = run_episode(sim, Expert(), max_sim_s=40.0 * len(TASKS[name].stages),
-                         noise=NoiseParams(start_probability=0.3) if noise else None)
+                         noise=NoiseParams(start_probability=0.3) if noise else None, sync=sync)
     assert result.success, result
     assert result.refused == 0
     assert (result.perturbed_steps > 0) == noise
