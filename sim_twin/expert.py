@@ -122,11 +122,12 @@ class Expert:
             self._advance("approach")
         if self.phase in ("release", "retreat", "done"):
             return
-        body = stages[self.stage][0]
+        body, goal_kind, _ = stages[self.stage]
         obj = np.asarray(state.objects[body], float)
         if held.get(body, False):
-            if self.phase in ("approach", "descend"):
-                self._advance("lift" if ee[2] < self.params.lift_z_m - 0.03 else "carry")
+            if self.phase in ("approach", "descend"):  # a lift stage ends in `lift`
+                low = ee[2] < self.params.lift_z_m - 0.03
+                self._advance("lift" if low or goal_kind == "lift" else "carry")
             return
         if self.phase in ("lift", "carry", "lower"):  # dropped, or never held
             self.attempts += 1

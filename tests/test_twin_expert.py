@@ -179,3 +179,15 @@ def test_sync_reads_drops_and_placements_from_the_state(model):
     legacy.phase = "carry"
     legacy.sync(replace(state, info={k: v for k, v in state.info.items() if k != "held"}))
     assert legacy.phase == "carry"  # states without the keys: left alone
+
+
+def test_sync_lifts_rather_than_carries_in_a_lift_stage(model):
+    """A lift stage has no place to carry to: held up high it stays in `lift` (which ends the
+    stage) and its action is finite."""
+    sim = TwinSim(model, TASKS["twin-goal/lift_green"], 1)
+    state = twin_state(sim)
+    body = state.info["stages"][0][0]
+    expert = Expert()
+    expert.sync(replace(state, info={**state.info, "held": {**state.info["held"], body: True}}))
+    assert expert.phase == "lift"
+    assert np.isfinite(expert.act(state)).all()
