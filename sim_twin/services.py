@@ -33,8 +33,11 @@ def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
     r = sim.reading()
     task, episode = sim.task, sim.episode
     first = episode.stages[0]
-    objects = sim.object_poses()
     bodies = sorted({b for s in episode.stages for b in (s.object, s.place) if b})
+    with sim.lock:  # one physics instant for the poses, the hand and the goals
+        objects = sim.object_poses()
+        held = {b: sim.held(b) for b in bodies}
+        stages_done = [stage_done(s, objects, sim.object_speed, sim.held) for s in episode.stages]
     info = {"instruction": task.instruction, "seed": sim.seed, "object": first.object,
             "place": first.place, "cube_half_m": CUBE_HALF_M, "bowl_radius_m": BOWL_RADIUS_M,
             "bowl_wall_height_m": BOWL_WALL_HEIGHT_M, "plate_half_height_m": PLATE_HALF_HEIGHT_M,
@@ -46,16 +49,15 @@ def twin_state(sim: TwinSim, extra: dict | None = None) -> TwinState:
             "names": dict(episode.names),
             # What the policy's own states need for relabelling (`Expert.sync`): which bodies
             # are in the hand, and which stages' goals hold now.
-            "held": {b: sim.held(b) for b in bodies},
-            "stages_done": [stage_done(s, objects, sim.object_speed, sim.held)
-                            for s in episode.stages]}
+            "held": held,
+            "stages_done": stages_done}
     info.update(extra or {})
     return TwinState(
         t_sim_s=r.time_s, t_mono_ns=time.monotonic_ns(), episode_id=sim.episode_id,
         task=task.name, ee_pose=tuple(float(v) for v in r.pose),
         gripper_width_m=float(r.gripper.width_m),
         objects={k: [float(v) for v in p] for k, p in objects.items()},
-        success=sim.success(), info=info)
+        success=all(stages_done), info=info)  # what `sim.success()` computes
 
 
 def parse_reset(payload: bytes, current_task: str) -> tuple[str, int, str]:
