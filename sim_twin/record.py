@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.reasoner.proprio import gripper_open01
+
 from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
 from .expert import PHASES
 from .suites import resolve_suites
@@ -198,7 +200,7 @@ def _proprio(state) -> np.ndarray:
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([*state.ee_pose[:3], roll, pitch, yaw,
-                     min(1.0, state.gripper_width_m / 0.08)], np.float32)
+                     gripper_open01(state.gripper_width_m)], np.float32)
 
 
 def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,

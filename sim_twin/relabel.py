@@ -70,15 +70,23 @@ class PolicyActor:
             return label
         if self.spec.force_upto:
             delta = decide_forced(self.reasoner, image, self.instruction, step,
-                                  self.oracle(step, state, label), self.spec.force_upto)
+                                  self.oracle(step, state, label), self.spec.force_upto,
+                                  self._proprio(state))
         else:
-            delta, _ = self.reasoner.decide(image, self.instruction, step)
+            delta, _ = self.reasoner.decide(image, self.instruction, step, self._proprio(state))
         self.policy_steps += 1
         return np.asarray(delta, float)
 
+    def _proprio(self, state):
+        """The arm's measured state, for a policy that takes it (None otherwise)."""
+        if not self.reasoner.proprio_dims:
+            return None
+        from agent.reasoner.proprio import proprio_from
+        return proprio_from(state.ee_pose[:3], state.gripper_width_m)
+
 
 def decide_forced(reasoner, rgb224, instruction: str, step: int, trace_text: str,
-                  upto: str) -> tuple[float, ...]:
+                  upto: str, proprio=None) -> tuple[float, ...]:
     """The action after `trace_text`'s steps up to and including `upto` (its text tokenised as
     the training data is: `" " + text`), the model writing the later steps and the action
     greedily, one step after the other as `ecot` does."""
@@ -88,7 +96,7 @@ def decide_forced(reasoner, rgb224, instruction: str, step: int, trace_text: str
     from agent.reasoner.schedulers.base import Ctx
     from agent.reasoner.schedulers.sequential import run_action, run_steps
     sched, policy = reasoner.scheduler, reasoner.policy
-    ctx = Ctx(sched, Observation(rgb224, instruction, step))
+    ctx = Ctx(sched, Observation(rgb224, instruction, step, proprio))
     given = ecot.parse_trace(trace_text)
     order = list(sched.order)
     keep = {tag: policy.tokenizer.encode(" " + given.get(tag), add_special_tokens=False)

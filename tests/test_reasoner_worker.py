@@ -102,3 +102,53 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
     assert tr.text.startswith("TASK:") and tr.text.endswith("ACTION:")
     after = [t for t in traces[n_before:] if t.episode_id == "ep2"]
     assert after and len(after[0].steps) == len(ecot.BRIDGE_ORDER)  # reset: cache cleared
+
+
+def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_path_factory):
+    """A policy with proprioception acts only on frames with an arm state reported near their
+    capture (the executor's status): none while the executor is silent, then actions."""
+    from agent.bus.messages import ExecutorStatus
+    ckpt = tiny_checkpoint("twin-proprio", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
+                                          "mode": "fast", "rate_hz": 4.0, "action_ttl_s": 2.0})
+    cfg = load_config(path)
+    keys = Keys(cfg.robot, cfg.camera.name)
+    actions = []
+    with open_session(cfg.bus, listen_anchor=True) as session:
+        bus = Bus(session)
+        bus.subscribe(keys.action, Action, lambda m, k: actions.append(m))
+        proc = subprocess.Popen([sys.executable, "-m", "agent.reasoner.worker", "--config", str(path)],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        stop, reporting = threading.Event(), threading.Event()
+
+        def feed():
+            seq = 0
+            while not stop.wait(0.1):
+                seq += 1
+                mono, wall = now_ns()
+                bus.publish(keys.camera("color"), Frame(seq, "front", mono, wall, 640, 480, "jpeg",
+                                                         jpeg(seq % 40)), drop=True)
+                bus.publish(keys.instruction, Instruction(1, "ep1", "Pick up the red cube",
+                                                          time.time_ns(), seq == 1))
+                if reporting.is_set():
+                    bus.publish(keys.executor_status, ExecutorStatus(
+                        mono, wall, "holding", True, "", "ep1", 0, seq, 0, 0, 0,
+                        ee_pose=(0.45, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0), gripper_width_m=0.08))
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        try:
+            time.sleep(12)  # the worker loads and sees frames, but no arm state
+            silent = len(actions)
+            reporting.set()
+            wait_for(lambda: len(actions) >= silent + 3, 60)
+        finally:
+            stop.set()
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=60)
+        bus.close()
+    assert proc.returncode == 0, out
+    assert silent == 0, out
+    assert len(actions) >= 3, out
+    assert "no arm state within 250 ms" in out
+    assert all(len(a.delta) == 7 for a in actions)

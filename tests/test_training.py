@@ -346,3 +346,38 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
     assert forced["boxes_scored"] == 3 and forced["box_px"] == 0.0
     with pytest.raises(ValueError, match="not a reasoning tag"):
         free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)
+
+
+def test_proprio_trains_exports_and_noises_only_the_position(tiny_data, tmp_path):
+    """--proprio: the exported policy takes the state, standardised with the training steps'
+    statistics; the training batches carry it with noise on x, y, z only (the hand's opening
+    is exact), validation batches without noise; the free-running check feeds it."""
+    import torch
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.training.cli import run
+    from agent.training.loop import Trainer, TrainConfig
+    from agent.training.data import load_data
+    from agent.training.metrics import free_running_error
+    from transformers import PreTrainedTokenizerFast
+    assert run(_args(tiny_data, tmp_path / "p", steps=2, proprio=True,
+                     proprio_noise_m=0.01)) == 0
+    model = TwinPolicy.load(tmp_path / "p" / "export")
+    assert model.cfg.proprio_dims == 4 and model.cfg.num_image_tokens == 65
+    assert model.cfg.proprio_mean == (0.0, 0.0, 0.0, 0.0)  # tiny_data's states are all zero
+    episodes, stats, _, _ = load_data(str(tiny_data))
+    tok = PreTrainedTokenizerFast.from_pretrained(tmp_path / "p" / "tokenizer")
+    trainer = Trainer(TrainConfig(data=str(tiny_data), out=str(tmp_path / "q"), batch_size=8,
+                                  hidden=64, layers=1, threads=1, proprio=True,
+                                  proprio_noise_m=0.01), episodes, stats, tok)
+    batch = trainer.batcher.sample()
+    noise = batch["proprio"]
+    assert noise.shape == (8, 4) and 0.003 < float(noise[:, :3].std()) < 0.03
+    assert torch.equal(noise[:, 3], torch.zeros(8))
+    from agent.training.data import collate
+    val = collate(trainer.enc, [(s, None) for s in trainer.val[0]], None,
+                  trainer.batcher.targets, trainer.batcher.proprio_dims)  # as validate() builds it
+    assert torch.equal(val["proprio"], torch.zeros(len(trainer.val[0]), 4))
+    assert trainer.validate(max_items=4)["val_loss"] > 0
+    free = free_running_error(str(tmp_path / "p" / "export"), str(tiny_data), [0], max_steps=2,
+                              max_new_tokens=4)
+    assert free["n"] == 2

@@ -15,8 +15,10 @@ from agent.reasoner import ecot
 
 
 def frame_windows(data_dir: str, n_episodes: int, window: int, seed: int = 0):
-    """[(instruction, [(rgb224, t), ...]), ...]: one window of consecutive steps from each of the
-    dataset's last `n_episodes` episodes (recorded last: the least likely to be trained on)."""
+    """[(instruction, [(rgb224, t, proprio), ...]), ...]: one window of consecutive steps from
+    each of the dataset's last `n_episodes` episodes (recorded last: the least likely to be
+    trained on); `proprio` is the recorded arm state (for a policy that takes it) or None."""
+    from agent.training.aux import STATE_DIMS
     from agent.training.data import decode_image, load_steps
     episodes, _ = load_steps(data_dir, indices=list(range(-n_episodes, 0)))
     rng = np.random.default_rng(seed)
@@ -24,7 +26,10 @@ def frame_windows(data_dir: str, n_episodes: int, window: int, seed: int = 0):
     for ep in episodes:
         start = int(rng.integers(0, max(1, len(ep) - window + 1)))
         steps = ep[start:start + window]
-        out.append((steps[0].instruction, [(decode_image(s.image_jpeg), s.t) for s in steps]))
+        out.append((steps[0].instruction, [
+            (decode_image(s.image_jpeg), s.t,
+             None if s.state is None else tuple(float(v) for v in s.state[list(STATE_DIMS)]))
+            for s in steps]))
     return out
 
 
@@ -54,8 +59,8 @@ def measure(reasoner, windows) -> dict:
     af: list[list[float]] = [[] for _ in range(len(order) + 1)]
     for instruction, frames in windows:
         reasoner.reset()
-        for rgb, t in frames:
-            obs = Observation(rgb, instruction, t)
+        for rgb, t, proprio in frames:
+            obs = Observation(rgb, instruction, t, proprio if policy.proprio_dims else None)
             decision = sched.step(obs)
             final = policy.actions.decode(decision.action_ids)
             steps = [(tag, c) for tag, c in decision.steps if tag != ecot.ACTION]

@@ -61,11 +61,17 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def bench_observation(policy, frame, t: int):
+    """One benchmark step's input; a policy that takes the arm's state gets its training
+    data's mean state (the benchmark's frames carry none)."""
+    from .schedulers import Observation
+    return Observation(frame, INSTRUCTION, t, policy.proprio_mean or None)
+
+
 def run_mode(sched, frames, warmup: int, rate_hz: float = 0.0) -> list:
     """One episode over `frames`: the decisions (the first `warmup` are not timed). `rate_hz`
     > 0: a step starts at most that often, on a fixed schedule, as the reasoning worker paces
     them (a step longer than the period starts the next one at once); 0: back to back."""
-    from .schedulers import Observation
     decisions = []
     sched.reset()
     period_ns, next_ns = int(1e9 / rate_hz) if rate_hz > 0 else 0, time.monotonic_ns()
@@ -74,7 +80,7 @@ def run_mode(sched, frames, warmup: int, rate_hz: float = 0.0) -> list:
             time.sleep(max(0, next_ns - time.monotonic_ns()) / 1e9)
             next_ns = max(next_ns + period_ns, time.monotonic_ns())
         cpu0 = time.process_time_ns()
-        d = sched.step(Observation(f, INSTRUCTION, t))
+        d = sched.step(bench_observation(sched.policy, f, t))
         d.extra["cpu_ms"] = (time.process_time_ns() - cpu0) / 1e6
         if hasattr(sched, "refreshes"):  # fast-async: background refreshes completed so far
             d.extra["refreshes_done"] = sched.refreshes
@@ -110,17 +116,17 @@ def _refresh_rate(episodes: list[list], warmup: int) -> dict:
 def batching_contrast(policy, engine, frames, budget) -> dict:
     """One fast step's N+1 requests on static (left-padded) vs continuous batching."""
     from .engines import make_engine
-    from .schedulers import Observation, make_scheduler
+    from .schedulers import make_scheduler
     from .schedulers.base import Ctx
     from .schedulers.fast import fan_out
     sched = make_scheduler("fast", engine, budget)
-    sched.step(Observation(frames[0], INSTRUCTION, 0))
+    sched.step(bench_observation(policy, frames[0], 0))
     out = {}
     static = make_engine("transformers-static", policy)
     try:
         for name, eng in (("continuous", engine), ("static", static)):
             sched.engine = eng
-            ctx = Ctx(sched, Observation(frames[1], INSTRUCTION, 1))
+            ctx = Ctx(sched, bench_observation(policy, frames[1], 1))
             n0 = eng.tokens_processed()
             res = [f.result() for f in fan_out(ctx, sched._prev, list(sched.order) + ["ACTION:"])]
             lens = [len(r.ids) for r in res]
@@ -219,10 +225,9 @@ def identical(ref, got) -> bool:
 
 def soak(sched, frames, duration_s: float) -> dict:
     """Runs one mode for `duration_s`; RSS sampled each minute (no growth = flat)."""
-    from .schedulers import Observation
     t_end, t, samples, next_sample = time.monotonic() + duration_s, 0, [], 0.0
     while time.monotonic() < t_end:
-        sched.step(Observation(frames[t % len(frames)], INSTRUCTION, t))
+        sched.step(bench_observation(sched.policy, frames[t % len(frames)], t))
         t += 1
         if time.monotonic() >= next_sample:
             samples.append(round(rss_mb(), 1))

@@ -63,7 +63,7 @@ def build_policy(cfg: CheckConfig):
         m.eval()
 
     @torch.no_grad()
-    def encoder(rgb):
+    def encoder(rgb, proprio=None):
         x = torch.as_tensor(rgb, device=cfg.device).permute(2, 0, 1)[None].to(dtype) / 127.5 - 1
         return proj(widen(blocks(vision(x).transpose(1, 2))))[0]
 

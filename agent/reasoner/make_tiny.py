@@ -2,8 +2,9 @@
 
     python -m agent.reasoner.make_tiny --layout twin --out DIR
     python -m agent.reasoner.make_tiny --layout openvla --out DIR
+    python -m agent.reasoner.make_tiny --layout twin-proprio --out DIR   # takes the arm's state
 
-Both have the twin's sizes (decoder: hidden 256, 4 layers, 4 heads of 64, vocab 2048, ~4.7 M
+All have the twin's sizes (decoder: hidden 256, 4 layers, 4 heads of 64, vocab 2048, ~4.7 M
 parameters; 64 image tokens), the ECoT tokenizer, and a dataset_statistics.json.
 """
 
@@ -27,13 +28,20 @@ def stats_json(key: str) -> dict:
     return {key: {"action": stats, "num_trajectories": 0, "num_transitions": 0}}
 
 
-def make_twin(out: Path, seed: int = 0, init_std: float = 0.1) -> Path:
+# A tiny twin with proprioception: a plausible TCP place and spread (m) and the hand's opening.
+TINY_PROPRIO = {"proprio_dims": 4, "proprio_mean": (0.45, 0.0, 0.2, 0.7),
+                "proprio_std": (0.1, 0.15, 0.1, 0.25)}
+
+
+def make_twin(out: Path, seed: int = 0, init_std: float = 0.1, proprio: bool = False) -> Path:
+    """`proprio`: the policy takes the arm's state with each image (`TINY_PROPRIO`)."""
     import torch
     from .models.twin import TwinConfig, TwinPolicy
     from .tokenizer import build_tokenizer
     torch.manual_seed(seed)
     tok = build_tokenizer()
-    cfg = replace(TwinConfig(), vocab_size=len(tok), init_std=init_std)
+    cfg = replace(TwinConfig(), vocab_size=len(tok), init_std=init_std,
+                  **(TINY_PROPRIO if proprio else {}))
     model = TwinPolicy(cfg).eval()
     out = model.save(out, tokenizer=tok, stats=stats_json("twin"))
     _mark_random(out)
@@ -91,7 +99,8 @@ def _mark_random(out: Path) -> None:
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
 
-LAYOUTS = {"twin": make_twin, "openvla": make_openvla}
+LAYOUTS = {"twin": make_twin, "openvla": make_openvla,
+           "twin-proprio": lambda out, seed=0: make_twin(out, seed, proprio=True)}
 
 
 def main(argv=None) -> int:

@@ -37,10 +37,17 @@ class Reasoner:
     def __init__(self, policy, engine, scheduler):
         self.policy, self.engine, self.scheduler = policy, engine, scheduler
 
-    def decide(self, rgb224: np.ndarray, instruction: str, t: int):
-        """(delta7, decision): the un-normalised EE delta and what produced it."""
+    @property
+    def proprio_dims(self) -> int:
+        """How many values of the arm's state the policy takes with each image (0: none)."""
+        return self.policy.proprio_dims
+
+    def decide(self, rgb224: np.ndarray, instruction: str, t: int, proprio=None):
+        """(delta7, decision): the un-normalised EE delta and what produced it. `proprio`: the
+        arm's state, for a policy that takes it (`proprio_dims`; twin.PROPRIO_NAMES)."""
         from .schedulers import Observation
-        d = self.scheduler.step(Observation(rgb224, instruction, t))
+        d = self.scheduler.step(Observation(rgb224, instruction, t,
+                                            None if proprio is None else tuple(proprio)))
         return to_delta(self.policy, d.action_ids), d
 
     def policy_text(self, decision) -> str:

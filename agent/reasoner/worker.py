@@ -6,6 +6,9 @@ Zenoh callbacks only store the newest color Frame and the Instruction; inference
 own thread, always on the newest frame (older ones are dropped, never queued), at most
 `policy.rate_hz` times a second, and skips a frame already older than `policy.action_ttl_s`.
 A new Instruction with `reset=True` or a new episode id clears the cached reasoning.
+A policy that takes the arm's state (`proprio_dims`) gets the executor's reported state nearest
+the frame's capture; a frame with none within `ARM_STATE_MAX_GAP_NS` is skipped (counted), so the
+executor's TTL holds the arm until the state is back.
 """
 
 from __future__ import annotations
@@ -16,15 +19,19 @@ import os
 import threading
 import time
 
-from ..bus.messages import Action, Frame, Instruction, Trace, now_ns
+from ..bus.messages import Action, ExecutorStatus, Frame, Instruction, Trace, now_ns
 from ..worker import WorkerContext, run_worker
 from .frames import Latest, to_rgb224
+from .proprio import StateHistory, proprio_from
 
 log = logging.getLogger("ecot.reasoner.worker")
 
 # A frame received longer ago than this has waited for the worker (through an inference or the
 # rate wait): the worker takes the next one instead.
 FRESH_FRAME_NS = 5_000_000
+# The executor reports the arm's state at 10 Hz: a frame's nearest report is at most ~50 ms away;
+# none within this means the executor is not reporting.
+ARM_STATE_MAX_GAP_NS = 250_000_000
 
 
 class PolicyLoop:
@@ -38,7 +45,8 @@ class PolicyLoop:
         self.ttl_s = ctx.cfg.policy.action_ttl_s
         self.mode = ctx.cfg.policy.mode
         self.action_seq = self.trace_seq = 0
-        self.stale_drops = self.errors = 0
+        self.stale_drops = self.errors = self.no_arm_state = self.bad_arm_state = 0
+        self.arm_states = StateHistory()
         self._episode, self._t, self._instr_version = None, 0, 0
         self._thread = threading.Thread(target=self._run, name="policy-infer", daemon=True)
 
@@ -48,6 +56,14 @@ class PolicyLoop:
 
     def on_instruction(self, msg: Instruction, key: str) -> None:
         self.instruction.put(msg)
+
+    def on_status(self, msg: ExecutorStatus, key: str) -> None:
+        """The arm's measured state, for a policy that takes it; a report without a usable pose
+        (no arm connected yet) is counted and left out."""
+        try:
+            self.arm_states.put(msg.t_mono_ns, proprio_from(msg.ee_pose[:3], msg.gripper_width_m))
+        except ValueError:
+            self.bad_arm_state += 1
 
     def start(self) -> None:
         self._thread.start()
@@ -82,10 +98,21 @@ class PolicyLoop:
             if (time.monotonic_ns() - frame.t_capture_mono_ns) / 1e9 > self.ttl_s:
                 self.stale_drops += 1
                 continue
+            proprio = None
+            if self.reasoner.proprio_dims:
+                proprio = self.arm_states.at(frame.t_capture_mono_ns, ARM_STATE_MAX_GAP_NS)
+                if proprio is None:
+                    self.no_arm_state += 1
+                    if self.no_arm_state in (1, 10, 100) or self.no_arm_state % 1000 == 0:
+                        log.warning("policy: no arm state within %d ms of frame %d (%d frames "
+                                    "skipped so far): the policy takes the arm's state; is "
+                                    "the executor reporting?", ARM_STATE_MAX_GAP_NS // 1_000_000,
+                                    frame.seq, self.no_arm_state)
+                    continue
             # A fixed schedule: a step that waited for its frame does not push the next one back.
             next_ns = max(next_ns + self.period_ns, time.monotonic_ns())
             try:
-                self._infer(frame, instr)
+                self._infer(frame, instr, proprio)
             except Exception:  # a bad frame or an engine error: count, log, keep serving
                 self.errors += 1
                 log.exception("policy: inference failed (%d so far)", self.errors)
@@ -101,10 +128,10 @@ class PolicyLoop:
             self._episode = instr.episode_id
         return self.instruction.peek()
 
-    def _infer(self, frame: Frame, instr: Instruction) -> None:
+    def _infer(self, frame: Frame, instr: Instruction, proprio=None) -> None:
         t_start = time.monotonic_ns()
         rgb = to_rgb224(frame.encoding, frame.data, frame.width, frame.height)
-        delta, d = self.reasoner.decide(rgb, instr.text, self._t)
+        delta, d = self.reasoner.decide(rgb, instr.text, self._t, proprio)
         self._t += 1
         t_ready, t_ready_wall = now_ns()
         infer_ms = (t_ready - t_start) / 1e6
@@ -145,13 +172,17 @@ def body(ctx: WorkerContext) -> None:
         loop = PolicyLoop(ctx, reasoner)
         ctx.bus.subscribe(ctx.keys.camera("color"), Frame, loop.on_frame)
         ctx.bus.subscribe(ctx.keys.instruction, Instruction, loop.on_instruction)
+        if reasoner.proprio_dims:
+            ctx.bus.subscribe(ctx.keys.executor_status, ExecutorStatus, loop.on_status)
         loop.start()
         ctx.ready()
         while not ctx.stopping.wait(0.2):
             pass
         loop.join(timeout_s=30)
         log.info("policy: stopped (%d actions, %d stale frames skipped, %d frames dropped, "
-                 "%d errors)", loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors)
+                 "%d errors, %d frames without an arm state, %d unusable arm states)",
+                 loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors,
+                 loop.no_arm_state, loop.bad_arm_state)
     finally:
         reasoner.close()
 

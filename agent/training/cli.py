@@ -59,6 +59,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-weight", type=float, default=TrainConfig.state_weight,
                    help="auxiliary state loss: the vision tower's tokens regress the TCP's "
                         "position and the gripper's opening (0: off)")
+    p.add_argument("--proprio", action="store_true",
+                   help="the policy also takes the arm's TCP x, y, z and the hand's opening "
+                        "(observation.state), one embedding after the image's; at run time the "
+                        "reasoning worker reads them from the executor's status")
+    p.add_argument("--proprio-noise-m", type=float, default=TrainConfig.proprio_noise_m,
+                   help="with --proprio: Gaussian noise (m) on the TCP position input in training")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")

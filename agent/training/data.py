@@ -292,12 +292,16 @@ class Batcher:
     def __init__(self, episodes: list[list[Step]], encoder: Encoder, batch_size: int,
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
                  brightness: float = 0.0, targets: AuxTargets | None = None,
-                 shift_labels: bool = False):
+                 shift_labels: bool = False, proprio_dims: tuple[int, ...] = (),
+                 proprio_noise_m: float = 0.0):
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
         self.shift_px, self.brightness, self.shift_labels = shift_px, brightness, shift_labels
         self.targets = targets
+        # The model's proprioception input (observation.state's dims), with Gaussian noise of
+        # `proprio_noise_m` on its positions so the image keeps its say.
+        self.proprio_dims, self.proprio_noise_m = tuple(proprio_dims), proprio_noise_m
         self.rng = np.random.default_rng(seed)
 
     def state(self) -> dict:
@@ -332,7 +336,13 @@ class Batcher:
                                                 next(queue))
         elif self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
-        return collate(self.enc, items, augment, self.targets)
+        batch = collate(self.enc, items, augment, self.targets, self.proprio_dims)
+        import torch
+        if self.proprio_dims and self.proprio_noise_m:
+            noise = self.rng.normal(0.0, self.proprio_noise_m, tuple(batch["proprio"].shape))
+            noise[:, [i for i, d in enumerate(self.proprio_dims) if d not in POSITION_DIMS]] = 0.0
+            batch["proprio"] += torch.from_numpy(noise.astype(np.float32))
+        return batch
 
 
 def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
@@ -371,10 +381,15 @@ def shift_trace(reasoning: str, dx_px: float, dy_px: float) -> str:
                               for tag, text in ecot.parse_trace(reasoning).steps])
 
 
-def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None):
+POSITION_DIMS = (0, 1, 2)  # observation.state's TCP x, y, z (m)
+
+
+def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None,
+            proprio_dims: tuple[int, ...] = ()):
     """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
-    through `augment`, uint8 HxWx3 -> same, when given), and per `targets` the patch_labels
-    [B, grid**2] of each example's own image and its standardised state [B, len(state_dims)]."""
+    through `augment`, uint8 HxWx3 -> same, when given), per `targets` the patch_labels
+    [B, grid**2] of each example's own image and its standardised state [B, len(state_dims)],
+    and with `proprio_dims` the model's raw proprioception input `proprio` [B, len(dims)]."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
@@ -408,4 +423,10 @@ def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None
             raise ValueError("the state head needs observation.state in every recorded step")
         x = np.stack([step.state[list(t.state_dims)] for step, _ in items])
         batch["state"] = torch.from_numpy(((x - t.state_mean) / t.state_std).astype(np.float32))
+    if proprio_dims:
+        if any(step.state is None for step, _ in items):
+            raise ValueError("a policy with proprioception needs observation.state in every "
+                             "recorded step")
+        batch["proprio"] = torch.from_numpy(np.stack(
+            [step.state[list(proprio_dims)] for step, _ in items]).astype(np.float32))
     return batch

@@ -66,6 +66,9 @@ class TrainConfig:
                                  # nearby object's box centre and the gripper's pixel are, to a
                                  # fraction of a patch (data.point_targets; aux.py)
                                  # The heads are training-only, not in the checkpoint.
+    proprio: bool = False        # the policy takes the arm's TCP x, y, z and the hand's opening
+                                 # (observation.state) as one more input after the image
+    proprio_noise_m: float = 0.005  # with proprio: Gaussian noise (m) on the TCP position input
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -98,7 +101,8 @@ def losses(model, batch, action_weight: float, bf16: bool):
     import torch
     import torch.nn.functional as F
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        out = model(batch["input_ids"], batch["pixel_values"], batch["attention_mask"])
+        out = model(batch["input_ids"], batch["pixel_values"], batch["attention_mask"],
+                    proprio=batch.get("proprio"))
     n_img = out.logits.shape[1] - batch["input_ids"].shape[1]
     logits = out.logits[:, n_img:-1].float()     # position of ids[j] predicts ids[j + 1]
     labels, groups = batch["labels"][:, 1:], batch["groups"][:, 1:]
@@ -136,10 +140,19 @@ class Trainer:
                                  shift_labels=cfg.shift_labels)
         self.val = renumber(val)
         heads = max(1, cfg.hidden // 64)
+        proprio = {}
+        if cfg.proprio:
+            if not cfg.proprio_noise_m >= 0:
+                raise ValueError(f"proprio_noise_m = {cfg.proprio_noise_m}: a noise std is >= 0 m")
+            from .aux import STATE_DIMS, state_norm
+            mean, std = state_norm(train)  # the TCP's x, y, z and the opening: PROPRIO_NAMES
+            proprio = {"proprio_dims": len(STATE_DIMS), "proprio_mean": tuple(mean.tolist()),
+                       "proprio_std": tuple(std.tolist())}
+            self.batcher.proprio_dims, self.batcher.proprio_noise_m = STATE_DIMS, cfg.proprio_noise_m
         self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
                                  layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden,
                                  vision_stem=cfg.vision_stem,
-                                 patch_px=32 if cfg.vision_stem == "conv" else 28)
+                                 patch_px=32 if cfg.vision_stem == "conv" else 28, **proprio)
         self.model = TwinPolicy(self.model_cfg).train()
         self.aux, self.box_names, self._vision_out = None, [], {}
         self.last_aux: dict[str, float] = {}  # the last step's auxiliary losses (aux.AuxHeads)
@@ -181,7 +194,7 @@ class Trainer:
             mean, std = state_norm(train)
         self.batcher.targets = D.AuxTargets(classes, grid, (classes or {}).get(GRIPPER_CLASS, 0),
                                             STATE_DIMS, mean, std, self.cfg.point_weight > 0)
-        self.aux = AuxHeads(self.model_cfg.num_image_tokens, self.model_cfg.vision_width,
+        self.aux = AuxHeads(self.model_cfg.num_patch_tokens, self.model_cfg.vision_width,
                             len(self.box_names), self.cfg.state_weight > 0,
                             points=self.cfg.point_weight > 0, box=self.cfg.box_weight > 0)
         self.model.vision.register_forward_hook(
@@ -210,7 +223,9 @@ class Trainer:
                              f"(--hidden/--layers or the tokenizer differ; first mismatch {bad[0]})")
         self.model.llm.load_state_dict(theirs)
         self.init_parts = ["decoder"]
-        for part in ("vision", "projector"):
+        for part in ("vision", "projector", "proprio"):
+            if getattr(self.model, part) is None or getattr(src, part) is None:
+                continue  # a policy without proprioception on one side: it starts fresh
             a, b = getattr(self.model, part).state_dict(), getattr(src, part).state_dict()
             if a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a):
                 getattr(self.model, part).load_state_dict(b)
@@ -310,7 +325,7 @@ class Trainer:
         with torch.no_grad():
             for i in range(0, len(pick), self.cfg.batch_size):
                 batch = D.collate(self.enc, [(s, None) for s in pick[i:i + self.cfg.batch_size]],
-                                  None, self.batcher.targets)
+                                  None, self.batcher.targets, self.batcher.proprio_dims)
                 loss, s, c, _ = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
                 sums += s
                 counts += c

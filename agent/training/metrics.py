@@ -38,8 +38,9 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
     with torch.no_grad():
         for i in range(0, len(steps), batch_size):
             chunk = steps[i:i + batch_size]
-            batch = D.collate(enc, [(s, None) for s in chunk])
-            logits = model(batch["input_ids"], batch["pixel_values"], batch["attention_mask"]).logits
+            batch = D.collate(enc, [(s, None) for s in chunk], proprio_dims=_proprio_dims(model))
+            logits = model(batch["input_ids"], batch["pixel_values"], batch["attention_mask"],
+                           proprio=batch.get("proprio")).logits
             n_img = logits.shape[1] - batch["input_ids"].shape[1]
             for b, s in enumerate(chunk):
                 length = int(batch["attention_mask"][b].sum())
@@ -91,8 +92,11 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                 if tag == force_upto:
                     break
             prompt += forced
+            dims = _proprio_dims(model)
+            proprio = torch.from_numpy(s.state[list(dims)][None].astype(np.float32)) \
+                if dims else None
             embeds = model.inputs_embeds(torch.tensor([prompt]),
-                                         preprocess(D.decode_image(s.image_jpeg).copy()))
+                                         preprocess(D.decode_image(s.image_jpeg).copy()), proprio)
             out = model.llm.generate(inputs_embeds=embeds, max_new_tokens=max_new_tokens,
                                      attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
                                      do_sample=False, eos_token_id=tok.eos_token_id,
@@ -113,6 +117,12 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
             "box_px": mean(box), "boxes_scored": len(box), "no_action": missing, "n": len(steps)}
+
+
+def _proprio_dims(model) -> tuple[int, ...]:
+    """observation.state's dims the model takes as input (none for a policy without them)."""
+    from .aux import STATE_DIMS
+    return STATE_DIMS if model.cfg.proprio_dims else ()
 
 
 def main(argv=None) -> int:

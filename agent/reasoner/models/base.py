@@ -111,13 +111,15 @@ class PolicyModel:
     actions: ActionTokenizer
     stats: ActionStats | None
     num_image_tokens: int
-    encoder: object                   # callable: uint8 HxWx3 (224) -> [P, H] tensor
+    encoder: object                   # callable: (uint8 HxWx3 (224), proprio | None) -> [P, H]
     ckpt_dir: Path
     order: tuple[str, ...] = ecot.BRIDGE_ORDER
     tag_ids: dict[str, tuple[int, ...]] = field(default_factory=dict)
     images: ImageTable | None = None
     llm_dir: Path | None = None       # a plain Llama directory (vLLM prompt-embeds serving)
     random_init: bool = False         # a tiny random checkpoint: step lengths are forced
+    proprio_dims: int = 0             # the arm's state it takes with each image (0: none)
+    proprio_mean: tuple[float, ...] = ()  # its training data's mean state (a neutral input)
 
     @property
     def bos_id(self) -> int:
@@ -132,9 +134,14 @@ class PolicyModel:
         return self.lm.get_input_embeddings()
 
     @torch.no_grad()
-    def encode_image(self, rgb224: np.ndarray) -> tuple[int, ...]:
-        """A 224x224x3 uint8 frame -> its placeholder ids (embeddings registered)."""
-        return self.images.add(self.encoder(rgb224), rgb224)
+    def encode_image(self, rgb224: np.ndarray, proprio=None) -> tuple[int, ...]:
+        """A 224x224x3 uint8 frame (with the arm's state, for a policy that takes it) -> its
+        placeholder ids (embeddings registered)."""
+        if self.proprio_dims and (proprio is None or len(proprio) != self.proprio_dims):
+            raise ValueError(f"{self.name} takes the arm's state ({self.proprio_dims} values) "
+                             f"with each image; got {proprio!r}")
+        return self.images.add(self.encoder(rgb224, proprio if self.proprio_dims else None),
+                               rgb224)
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

@@ -75,14 +75,16 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     table = wrap_embeddings(lm, model.cfg.num_image_tokens)
     tok = _tokenizer(ckpt)
 
-    def encoder(rgb: np.ndarray) -> torch.Tensor:
-        return model.image_embeds(preprocess(rgb, dtype).to(device))[0]
+    def encoder(rgb: np.ndarray, proprio=None) -> torch.Tensor:
+        state = None if proprio is None else torch.tensor([proprio], dtype=torch.float32)
+        return model.image_embeds(preprocess(rgb, dtype).to(device), state)[0]
 
     return PolicyModel(name=ckpt.name, layout="twin", lm=lm, tokenizer=tok,
                        actions=ActionTokenizer(action_vocab_size(tok)), stats=None,
                        num_image_tokens=model.cfg.num_image_tokens, encoder=encoder, ckpt_dir=ckpt,
                        order=ecot.ORDERS[meta.get("order", "bridge")], images=table,
-                       llm_dir=ckpt / "llm")
+                       llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
+                       proprio_mean=model.cfg.proprio_mean)
 
 
 def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:
@@ -104,7 +106,7 @@ def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     n_img = probe.shape[1]
     table = wrap_embeddings(lm, n_img)
 
-    def encoder(rgb: np.ndarray) -> torch.Tensor:
+    def encoder(rgb: np.ndarray, proprio=None) -> torch.Tensor:  # OpenVLA: no proprioception
         return model.projector(model.vision_backbone(_pixels(ckpt, rgb, dtype, device)))[0]
 
     order = ecot.LIBERO_ORDER if "libero" in ckpt.name.lower() else ecot.BRIDGE_ORDER

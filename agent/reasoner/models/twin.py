@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..proprio import PROPRIO_NAMES
+
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
 
 
@@ -40,8 +42,24 @@ class TwinConfig:
     max_positions: int = 1024
     tie_embeddings: bool = True
     init_std: float = 0.02
+    # Proprioception (0: none, as OpenVLA): the arm's measured TCP x, y, z (m, base frame) and
+    # the hand's opening (0..1, 1 = open), standardised with these, enter the decoder as one
+    # more embedding after the image's (`PROPRIO_NAMES`).
+    proprio_dims: int = 0
+    proprio_mean: tuple[float, ...] = ()
+    proprio_std: tuple[float, ...] = ()
 
     def __post_init__(self):
+        for key in ("proprio_mean", "proprio_std"):  # a JSON list -> a tuple
+            object.__setattr__(self, key, tuple(float(v) for v in getattr(self, key)))
+        if self.proprio_dims not in (0, len(PROPRIO_NAMES)):
+            raise ValueError(f"proprio_dims {self.proprio_dims}: 0 (none) or "
+                             f"{len(PROPRIO_NAMES)} ({', '.join(PROPRIO_NAMES)})")
+        if self.proprio_dims and not (len(self.proprio_mean) == len(self.proprio_std)
+                                      == self.proprio_dims and min(self.proprio_std) > 0):
+            raise ValueError(f"proprio_dims {self.proprio_dims} needs proprio_mean and "
+                             f"proprio_std of that length (std > 0), got {self.proprio_mean} "
+                             f"and {self.proprio_std}")
         if self.vision_stem not in VISION_STEMS:
             raise ValueError(f"vision_stem {self.vision_stem!r}: one of {sorted(VISION_STEMS)}")
         if self.vision_stem == "conv" and self.patch_px != ConvStem.STRIDE_PX:
@@ -52,8 +70,14 @@ class TwinConfig:
                              f"patch_px {self.patch_px}")
 
     @property
-    def num_image_tokens(self) -> int:
+    def num_patch_tokens(self) -> int:
+        """The vision tower's tokens."""
         return (self.image_size_px // self.patch_px) ** 2
+
+    @property
+    def num_image_tokens(self) -> int:
+        """The decoder's embeddings after BOS: the patches', and the state's if any."""
+        return self.num_patch_tokens + (1 if self.proprio_dims else 0)
 
     def llama_config(self):
         from transformers import LlamaConfig
@@ -98,7 +122,7 @@ class TwinVision(nn.Module):
         super().__init__()
         self.patch = ConvStem(cfg.vision_width) if cfg.vision_stem == "conv" else \
             nn.Conv2d(3, cfg.vision_width, cfg.patch_px, stride=cfg.patch_px)
-        self.pos = nn.Parameter(torch.randn(1, cfg.num_image_tokens, cfg.vision_width) * 0.02)
+        self.pos = nn.Parameter(torch.randn(1, cfg.num_patch_tokens, cfg.vision_width) * 0.02)
         layer = nn.TransformerEncoderLayer(cfg.vision_width, cfg.vision_heads,
                                            4 * cfg.vision_width, dropout=0.0, activation="gelu",
                                            batch_first=True, norm_first=True)
@@ -119,6 +143,21 @@ class Projector(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
+class ProprioEmbed(nn.Module):
+    """The raw state [B, D] -> standardised -> MLP -> [B, 1, hidden]: one decoder input."""
+
+    def __init__(self, cfg: TwinConfig):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(cfg.proprio_mean), persistent=False)
+        self.register_buffer("std", torch.tensor(cfg.proprio_std), persistent=False)
+        self.fc1, self.act = nn.Linear(cfg.proprio_dims, cfg.hidden), nn.GELU()
+        self.fc2 = nn.Linear(cfg.hidden, cfg.hidden)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        x = (state.to(self.mean.dtype) - self.mean) / self.std
+        return self.fc2(self.act(self.fc1(x.to(self.fc1.weight.dtype))))[:, None]
+
+
 class TwinPolicy(nn.Module):
     def __init__(self, cfg: TwinConfig):
         super().__init__()
@@ -126,20 +165,30 @@ class TwinPolicy(nn.Module):
         self.cfg = cfg
         self.vision = TwinVision(cfg)
         self.projector = Projector(cfg.vision_width, cfg.hidden)
+        self.proprio = ProprioEmbed(cfg) if cfg.proprio_dims else None
         self.llm = LlamaForCausalLM(cfg.llama_config())
 
-    def image_embeds(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        """[B, 3, 224, 224] normalised pixels -> [B, P, hidden] decoder inputs."""
-        return self.projector(self.vision(pixel_values))
+    def image_embeds(self, pixel_values: torch.Tensor, proprio=None) -> torch.Tensor:
+        """[B, 3, 224, 224] normalised pixels (and [B, D] raw proprioception, for a policy that
+        takes it) -> [B, num_image_tokens, hidden] decoder inputs."""
+        img = self.projector(self.vision(pixel_values))
+        if self.proprio is None:
+            return img
+        if proprio is None:
+            raise ValueError(f"this twin policy takes the arm's state ({', '.join(PROPRIO_NAMES)}) "
+                             "with each image; none was given")
+        state = torch.as_tensor(proprio, dtype=torch.float32, device=img.device).reshape(
+            img.shape[0], self.cfg.proprio_dims)
+        return torch.cat([img, self.proprio(state).to(img.dtype)], dim=1)
 
-    def inputs_embeds(self, input_ids, pixel_values) -> torch.Tensor:
+    def inputs_embeds(self, input_ids, pixel_values, proprio=None) -> torch.Tensor:
         """The decoder's input: BOS, the image's embeddings, then the rest of `input_ids`."""
         emb = self.llm.get_input_embeddings()(input_ids)
-        img = self.image_embeds(pixel_values.to(emb.dtype))
+        img = self.image_embeds(pixel_values.to(emb.dtype), proprio)
         return torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
 
-    def forward(self, input_ids, pixel_values, attention_mask=None, labels=None):
-        embeds = self.inputs_embeds(input_ids, pixel_values)
+    def forward(self, input_ids, pixel_values, attention_mask=None, labels=None, proprio=None):
+        embeds = self.inputs_embeds(input_ids, pixel_values, proprio)
         n_img = self.cfg.num_image_tokens
         if attention_mask is not None:
             ones = attention_mask.new_ones(attention_mask.shape[0], n_img)
@@ -161,6 +210,8 @@ class TwinPolicy(nn.Module):
         (out / "config.json").write_text(json.dumps(meta, indent=2))
         vis = {f"vision.{k}": v for k, v in self.vision.state_dict().items()}
         vis.update({f"projector.{k}": v for k, v in self.projector.state_dict().items()})
+        if self.proprio is not None:
+            vis.update({f"proprio.{k}": v for k, v in self.proprio.state_dict().items()})
         save_file({k: v.contiguous() for k, v in vis.items()}, str(out / "vision.safetensors"))
         self.llm.save_pretrained(out / "llm", safe_serialization=True)
         if tokenizer is not None:
@@ -182,6 +233,9 @@ class TwinPolicy(nn.Module):
         model.vision.load_state_dict({k[7:]: v for k, v in state.items() if k.startswith("vision.")})
         model.projector.load_state_dict({k[10:]: v for k, v in state.items()
                                          if k.startswith("projector.")})
+        if model.proprio is not None:
+            model.proprio.load_state_dict({k[8:]: v for k, v in state.items()
+                                           if k.startswith("proprio.")})
         model.llm = LlamaForCausalLM.from_pretrained(d / "llm", local_files_only=True, dtype=dtype)
         return model.to(dtype).eval()
 

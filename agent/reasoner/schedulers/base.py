@@ -27,6 +27,9 @@ class Observation:
     rgb224: np.ndarray   # 224x224x3 uint8
     instruction: str
     t: int               # control step index within the episode (budget lengths key on it)
+    # The arm's state for a policy that takes it (PolicyModel.proprio_dims; twin.PROPRIO_NAMES:
+    # TCP x, y, z m, hand opening 0..1); None for one that does not.
+    proprio: tuple[float, ...] | None = None
 
 
 @dataclass
@@ -76,7 +79,7 @@ class Ctx:
 
     def __init__(self, sched: Scheduler, obs: Observation):
         self.s, self.obs, self.policy = sched, obs, sched.policy
-        self.prefix = self.policy.prefix_ids(obs.instruction, self.policy.encode_image(obs.rgb224))
+        self.prefix = self.policy.prefix_ids(obs.instruction, self.policy.encode_image(obs.rgb224, obs.proprio))
 
     def tag_ids(self, tag: str) -> list[int]:
         return list(self.policy.tag_ids[tag])
