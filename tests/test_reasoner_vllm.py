@@ -74,3 +74,27 @@ def test_fast_async_on_vllm(vllm_engine):
         assert len(d.action_ids) == 7
     sched.drain()
     assert sched.refreshes >= 1
+
+
+def test_a_policy_with_proprioception_agrees_on_both_engines(tmp_path_factory):
+    """The arm's state is one more prompt embedding after the image's: vLLM's greedy output on a
+    twin that takes it is the transformers engine's, and a different state changes the trace."""
+    try:
+        import vllm  # noqa: F401
+    except Exception as e:
+        pytest.skip(f"vllm not importable: {e}")
+    policy = load_policy(tiny_checkpoint("twin-proprio",
+                                         tmp_path_factory.getbasetemp() / "reasoner-ckpt"))
+    out = {}
+    for name in ("vllm", "transformers"):
+        eng = make_engine(name, policy)
+        try:
+            sched = make_scheduler("ecot", eng, None)
+            out[name] = [sched.step(Observation(frames(1)[0], "put the carrot in the pot", 0,
+                                                (0.45, 0.0, z, 1.0))) for z in (0.3, 0.02)]
+        finally:
+            eng.close()
+    for a, b in zip(out["vllm"], out["transformers"]):
+        assert a.steps == b.steps and a.action_ids == b.action_ids
+    high, low = out["transformers"]
+    assert (high.steps, high.action_ids) != (low.steps, low.action_ids)
