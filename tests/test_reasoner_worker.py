@@ -32,6 +32,29 @@ def jpeg(t: int) -> bytes:
     return buf.getvalue()
 
 
+class WorkerProcess:
+    """The reasoning worker as a subprocess; on exit SIGTERMed, its output in `.out`."""
+
+    def __init__(self, config_path, stop: threading.Event):
+        self.path, self.stop, self.out = config_path, stop, ""
+
+    def __enter__(self):
+        self.proc = subprocess.Popen([sys.executable, "-m", "agent.reasoner.worker", "--config",
+                                      str(self.path)], cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True)
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.proc.send_signal(signal.SIGTERM)
+        self.out, _ = self.proc.communicate(timeout=60)
+        return False
+
+    @property
+    def returncode(self):
+        return self.proc.returncode
+
+
 def wait_for(cond, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not cond():
@@ -50,8 +73,6 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
         bus = Bus(session)
         bus.subscribe(keys.action, Action, lambda m, k: actions.append((time.monotonic(), m)))
         bus.subscribe(keys.trace, Trace, lambda m, k: traces.append(m))
-        proc = subprocess.Popen([sys.executable, "-m", "agent.reasoner.worker", "--config", str(path)],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         published, stop = {}, threading.Event()
 
         def camera():
@@ -64,7 +85,7 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
                                                          jpeg(seq % 40)), drop=True)
 
         cam = threading.Thread(target=camera, daemon=True)
-        try:
+        with WorkerProcess(path, stop) as proc:
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and not actions:
                 bus.publish(keys.instruction, Instruction(1, "ep1", "Put the carrot in the pot",
@@ -77,11 +98,8 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
             n_before = len(traces)
             bus.publish(keys.instruction, Instruction(2, "ep2", "Open the drawer", time.time_ns(), True))
             wait_for(lambda: any(t.episode_id == "ep2" for t in traces[n_before:]), 30)
-        finally:
-            stop.set()
-            proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=60)
         bus.close()
+    out = proc.out
     assert proc.returncode == 0, out
     seqs = [a.seq for _, a in actions]
     assert seqs == sorted(seqs) and len(actions) >= 4
@@ -117,8 +135,6 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
     with open_session(cfg.bus, listen_anchor=True) as session:
         bus = Bus(session)
         bus.subscribe(keys.action, Action, lambda m, k: actions.append(m))
-        proc = subprocess.Popen([sys.executable, "-m", "agent.reasoner.worker", "--config", str(path)],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         stop, reporting = threading.Event(), threading.Event()
 
         def feed():
@@ -137,16 +153,15 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
 
         feeder = threading.Thread(target=feed, daemon=True)
         feeder.start()
-        try:
-            time.sleep(12)  # the worker loads and sees frames, but no arm state
+        with WorkerProcess(path, stop) as proc:
+            wait_for(lambda: any(r.ok for r in session.liveliness().get(
+                keys.health("policy"), timeout=0.5)), 90)  # loaded and subscribed
+            time.sleep(3)  # ~30 frames, and no arm state
             silent = len(actions)
             reporting.set()
             wait_for(lambda: len(actions) >= silent + 3, 60)
-        finally:
-            stop.set()
-            proc.send_signal(signal.SIGTERM)
-            out, _ = proc.communicate(timeout=60)
         bus.close()
+    out = proc.out
     assert proc.returncode == 0, out
     assert silent == 0, out
     assert len(actions) >= 3, out
