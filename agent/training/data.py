@@ -337,8 +337,8 @@ class Batcher:
         elif self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
         batch = collate(self.enc, items, augment, self.targets, self.proprio_dims)
-        import torch
         if self.proprio_dims and self.proprio_noise_m:
+            import torch
             noise = self.rng.normal(0.0, self.proprio_noise_m, tuple(batch["proprio"].shape))
             noise[:, [i for i, d in enumerate(self.proprio_dims) if d not in POSITION_DIMS]] = 0.0
             batch["proprio"] += torch.from_numpy(noise.astype(np.float32))

@@ -144,17 +144,19 @@ class Projector(nn.Module):
 
 
 class ProprioEmbed(nn.Module):
-    """The raw state [B, D] -> standardised -> MLP -> [B, 1, hidden]: one decoder input."""
+    """The raw state [B, D] -> standardised (in fp32 whatever the weights' dtype: a bf16
+    position is ~2 mm coarse) -> MLP -> [B, 1, hidden]: one decoder input."""
 
     def __init__(self, cfg: TwinConfig):
         super().__init__()
-        self.register_buffer("mean", torch.tensor(cfg.proprio_mean), persistent=False)
-        self.register_buffer("std", torch.tensor(cfg.proprio_std), persistent=False)
+        self.mean, self.std = cfg.proprio_mean, cfg.proprio_std
         self.fc1, self.act = nn.Linear(cfg.proprio_dims, cfg.hidden), nn.GELU()
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        x = (state.to(self.mean.dtype) - self.mean) / self.std
+        mean, std = (torch.tensor(v, dtype=torch.float32, device=state.device)
+                     for v in (self.mean, self.std))
+        x = (state.float() - mean) / std
         return self.fc2(self.act(self.fc1(x.to(self.fc1.weight.dtype))))[:, None]
 
 

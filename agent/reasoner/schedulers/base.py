@@ -79,7 +79,8 @@ class Ctx:
 
     def __init__(self, sched: Scheduler, obs: Observation):
         self.s, self.obs, self.policy = sched, obs, sched.policy
-        self.prefix = self.policy.prefix_ids(obs.instruction, self.policy.encode_image(obs.rgb224, obs.proprio))
+        image_ids = self.policy.encode_image(obs.rgb224, obs.proprio)
+        self.prefix = self.policy.prefix_ids(obs.instruction, image_ids)
 
     def tag_ids(self, tag: str) -> list[int]:
         return list(self.policy.tag_ids[tag])
