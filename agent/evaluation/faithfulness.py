@@ -18,7 +18,7 @@ def frame_windows(data_dir: str, n_episodes: int, window: int, seed: int = 0):
     """[(instruction, [(rgb224, t, proprio), ...]), ...]: one window of consecutive steps from
     each of the dataset's last `n_episodes` episodes (recorded last: the least likely to be
     trained on); `proprio` is the recorded arm state (for a policy that takes it) or None."""
-    from agent.training.aux import STATE_DIMS
+    from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
     from agent.training.data import decode_image, load_steps
     episodes, _ = load_steps(data_dir, indices=list(range(-n_episodes, 0)))
     rng = np.random.default_rng(seed)
@@ -28,7 +28,7 @@ def frame_windows(data_dir: str, n_episodes: int, window: int, seed: int = 0):
         steps = ep[start:start + window]
         out.append((steps[0].instruction, [
             (decode_image(s.image_jpeg), s.t,
-             None if s.state is None else tuple(float(v) for v in s.state[list(STATE_DIMS)]))
+             None if s.state is None else tuple(float(v) for v in s.state[list(OBSERVATION_STATE_DIMS)]))
             for s in steps]))
     return out
 

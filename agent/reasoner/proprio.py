@@ -8,9 +8,13 @@ from the executor's status (`ExecutorStatus.ee_pose`, `gripper_width_m`).
 
 from __future__ import annotations
 
+import collections
 import math
+import threading
 
 PROPRIO_NAMES = ("x_m", "y_m", "z_m", "gripper_open")
+# Where they are in a recording's `observation.state` (x, y, z, roll, pitch, yaw, gripper).
+OBSERVATION_STATE_DIMS = (0, 1, 2, 6)
 HAND_MAX_WIDTH_M = 0.08
 
 
@@ -36,8 +40,6 @@ class StateHistory:
     the bus callback puts, the inference thread reads."""
 
     def __init__(self, keep: int = 32):
-        import collections
-        import threading
         self._items = collections.deque(maxlen=keep)
         self._lock = threading.Lock()
 

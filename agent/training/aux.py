@@ -24,10 +24,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
+
 from .data import BOX_IMAGE_PX
 
 GRIPPER_CLASS = "the gripper"     # the box head's class for the TCP's pixel
-STATE_DIMS = (0, 1, 2, 6)         # observation.state: x, y, z (m), gripper opening (0..1)
+# The state head's targets: observation.state's x, y, z (m) and gripper opening (0..1), the
+# quantities a policy with proprioception takes as input.
+STATE_DIMS = OBSERVATION_STATE_DIMS
 
 
 def state_norm(episodes) -> tuple[np.ndarray, np.ndarray]:

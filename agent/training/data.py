@@ -32,6 +32,7 @@ import numpy as np
 
 from agent.reasoner import ecot
 from agent.reasoner.actions import ActionTokenizer
+from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 
 IGNORE = -100
 GROUPS: tuple[str, ...] = tuple(t for t in ecot.BRIDGE_ORDER)  # ACTION last
@@ -381,7 +382,7 @@ def shift_trace(reasoning: str, dx_px: float, dy_px: float) -> str:
                               for tag, text in ecot.parse_trace(reasoning).steps])
 
 
-POSITION_DIMS = (0, 1, 2)  # observation.state's TCP x, y, z (m)
+POSITION_DIMS = OBSERVATION_STATE_DIMS[:3]  # observation.state's TCP x, y, z (m)
 
 
 def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None,

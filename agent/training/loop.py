@@ -144,11 +144,12 @@ class Trainer:
         if cfg.proprio:
             if not cfg.proprio_noise_m >= 0:
                 raise ValueError(f"proprio_noise_m = {cfg.proprio_noise_m}: a noise std is >= 0 m")
-            from .aux import STATE_DIMS, state_norm
-            mean, std = state_norm(train)  # the TCP's x, y, z and the opening: PROPRIO_NAMES
-            proprio = {"proprio_dims": len(STATE_DIMS), "proprio_mean": tuple(mean.tolist()),
+            from agent.reasoner.proprio import OBSERVATION_STATE_DIMS as dims
+            from .aux import state_norm  # over the same dims: the TCP's x, y, z and the opening
+            mean, std = state_norm(train)
+            proprio = {"proprio_dims": len(dims), "proprio_mean": tuple(mean.tolist()),
                        "proprio_std": tuple(std.tolist())}
-            self.batcher.proprio_dims, self.batcher.proprio_noise_m = STATE_DIMS, cfg.proprio_noise_m
+            self.batcher.proprio_dims, self.batcher.proprio_noise_m = dims, cfg.proprio_noise_m
         self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
                                  layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden,
                                  vision_stem=cfg.vision_stem,

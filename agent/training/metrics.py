@@ -121,8 +121,8 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
 
 def _proprio_dims(model) -> tuple[int, ...]:
     """observation.state's dims the model takes as input (none for a policy without them)."""
-    from .aux import STATE_DIMS
-    return STATE_DIMS if model.cfg.proprio_dims else ()
+    from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
+    return OBSERVATION_STATE_DIMS if model.cfg.proprio_dims else ()
 
 
 def main(argv=None) -> int:
