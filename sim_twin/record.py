@@ -48,10 +48,12 @@ class RecordJob:
     seed: int
     noise: bool
     turn: bool = True  # the expert's ExpertParams.turn
+    noise_kind: str = "bursts"  # rollout.NOISE_KINDS
 
 
 def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
-              noise_fraction: float = 0.3, turn: bool = True) -> list[RecordJob]:
+              noise_fraction: float = 0.3, turn: bool = True,
+              noise_kind: str = "bursts") -> list[RecordJob]:
     """`episodes` per suite, interleaved across suites (so a partial run covers all of them)."""
     suites = resolve_suites(suite_name)
     jobs = []
@@ -59,7 +61,7 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
         for s in suites:
             noise = bool(np.random.default_rng(seed0 + i).random() < noise_fraction)
             jobs.append(RecordJob(len(jobs), s.name, s.tasks[i % len(s.tasks)].name, seed0 + i,
-                                  noise, turn))
+                                  noise, turn, noise_kind))
     return jobs
 
 
@@ -124,7 +126,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     from agent.reasoner.frames import to_rgb224
     from .annotate import Camera, Labeler, StepRecord
     from .expert import Expert, ExpertParams
-    from .rollout import NoiseParams, StreamParams, run_episode
+    from .rollout import NOISE_KINDS, StreamParams, run_episode
     from .scene import CAMERA_FOVY_DEG
     from .sim import TwinSim
     from .tasks import get_task
@@ -173,7 +175,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                             lambda step: render(step)[1], oracle)
     limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
-                         noise=NoiseParams() if job.noise and actor is None else None,
+                         noise=NOISE_KINDS[job.noise_kind]() if job.noise and actor is None else None,
                          observer=observe, actor=actor)
     if not records or (actor is None and not result.success):
         return None
@@ -185,6 +187,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
         image_stats={IMAGE_224_KEY: _image_stats(f224)},
         extra={"suite": job.suite, "noise": job.noise and actor is None, "turn": job.turn,
+               **({"noise_kind": job.noise_kind} if job.noise and actor is None else {}),
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
@@ -206,12 +209,17 @@ def _proprio(state) -> np.ndarray:
 def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: int = 640,
            height: int = 480, jpeg_quality: int = 90, noise_fraction: float = 0.3,
            seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
-           physics_hz: int = PHYSICS_HZ, policy=None, turn: bool = True) -> dict:
+           physics_hz: int = PHYSICS_HZ, policy=None, turn: bool = True,
+           noise_kind: str = "bursts") -> dict:
     """Records (or resumes recording) the dataset at `out`; returns the throughput report.
     `policy` (a `relabel.PolicySpec`): the episodes are that policy's rollouts, relabelled by the
-    expert (DAgger), instead of the expert's demonstrations. `turn`: ExpertParams.turn."""
+    expert (DAgger), instead of the expert's demonstrations. `turn`: ExpertParams.turn.
+    `noise_kind`: the noise of the `noise_fraction` episodes (`rollout.NOISE_KINDS`)."""
+    from .rollout import NOISE_KINDS
     from .tasks import get_task
-    jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn)
+    if noise_kind not in NOISE_KINDS:
+        raise ValueError(f"noise kind {noise_kind!r}: choose one of {sorted(NOISE_KINDS)}")
+    jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn, noise_kind)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
     todo = jobs[writer.next_index:]
@@ -296,6 +304,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--noise", type=float, default=0.3, help="fraction with noise injection")
+    from agent.commands.twin_cmd import add_noise_kind_argument
+    add_noise_kind_argument(parser)
     parser.add_argument("--seed", type=int, default=RECORD_SEED0)
     parser.add_argument("--physics-hz", type=int, default=PHYSICS_HZ)
     parser.add_argument("--width", type=int, default=640)
@@ -314,7 +324,8 @@ def main(argv=None) -> int:
     choose_gl()
     report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
                     noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
-                    physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn)
+                    physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
+                    noise_kind=args.noise_kind)
     print(json.dumps(report))
     return 0
 

@@ -6,7 +6,14 @@ demonstration recorder.
 Noise injection (DART-style "perturb and recover"): with `NoiseParams`, short bursts of a random
 translation are added to the *executed* action in the free-space phases; the expert, closed-loop,
 recovers. The *label* stays the expert's clean action, so demonstrations cover off-nominal states
-with corrective labels."""
+with corrective labels.
+
+Drift (`DriftParams`, session 10): longer runs of a steady offset (several steps of a few mm
+each, up to ~10 cm in all) in every moving phase, the descent and the carry included, with the
+expert's phase read from the state (`Expert.sync`) as in a relabelled policy rollout. It puts
+the arm where a learned policy's own errors take it (low beside the object, the load off its
+line) with the expert's corrections as the labels, at the recorder's cost rather than a policy
+rollout's."""
 
 from __future__ import annotations
 
@@ -43,12 +50,32 @@ class NoiseParams:
     magnitude_m: float = 0.015  # per policy step, added to the executed translation
     phases: tuple[str, ...] = ("approach", "carry", "retreat")
     seed_offset: int = 7919  # the burst generator's seed is the episode's seed + this
+    sync: bool = False  # the bursts stay in free space: the expert's own machine keeps up
+
+    def perturber(self, seed: int) -> "Perturber":
+        return Perturber(self, seed)
+
+
+@dataclass(frozen=True)
+class DriftParams:
+    start_probability: float = 0.08  # per policy step, outside a drift
+    burst_steps: tuple[int, int] = (3, 10)  # inclusive: a drift's length
+    magnitude_m: tuple[float, float] = (0.004, 0.012)  # per policy step, uniform
+    phases: tuple[str, ...] = ("approach", "descend", "lift", "carry", "lower", "retreat")
+    seed_offset: int = 104729
+    sync: bool = True  # a drift in the descent or the carry can outrun the phase machine
+
+    def perturber(self, seed: int) -> "Perturber":
+        return Perturber(self, seed)
+
+
+NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams}
 
 
 class Perturber:
-    """The noise bursts of one episode, seeded."""
+    """The noise bursts (or drifts) of one episode, seeded."""
 
-    def __init__(self, params: NoiseParams, seed: int):
+    def __init__(self, params: NoiseParams | DriftParams, seed: int):
         self.params, self.rng = params, np.random.default_rng(seed + params.seed_offset)
         self.left, self.offset = 0, np.zeros(3)
 
@@ -57,7 +84,9 @@ class Perturber:
         if self.left == 0 and phase in p.phases and self.rng.random() < p.start_probability:
             self.left = int(self.rng.integers(p.burst_steps[0], p.burst_steps[1] + 1))
             d = self.rng.normal(size=3)
-            self.offset = d / max(np.linalg.norm(d), 1e-9) * p.magnitude_m
+            size = (self.rng.uniform(*p.magnitude_m) if isinstance(p.magnitude_m, tuple)
+                    else p.magnitude_m)
+            self.offset = d / max(np.linalg.norm(d), 1e-9) * size
         if self.left == 0 or phase not in p.phases:
             self.left = 0
             return action
@@ -76,7 +105,8 @@ class Rollout:
 
 
 def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
-                params: StreamParams = StreamParams(), noise: NoiseParams | None = None,
+                params: StreamParams = StreamParams(),
+                noise: NoiseParams | DriftParams | None = None,
                 observer=None, actor=None, sync: bool = False) -> Rollout:
     """Runs one episode from the sim's current layout until success or `max_sim_s`.
 
@@ -86,7 +116,8 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
     being relabelled by the expert, DAgger-style); the label is still the expert's, its phase
     read from the state each step (`Expert.sync`; `sync=True` does that without an actor)."""
     expert.reset()
-    perturb = Perturber(noise, sim.seed) if noise is not None else None
+    perturb = noise.perturber(sim.seed) if noise is not None else None
+    sync = sync or (noise is not None and noise.sync)
     perturbed = 0
     start = sim.start_cartesian()
     guard = Guard(GuardOptions(), KIND_CARTESIAN, start)

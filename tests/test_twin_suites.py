@@ -6,7 +6,7 @@ import pytest
 
 from sim_twin.expert import Expert
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
-from sim_twin.rollout import NoiseParams, Perturber, run_episode
+from sim_twin.rollout import NOISE_KINDS, DriftParams, NoiseParams, Perturber, run_episode
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
 from sim_twin.sim import TwinSim
@@ -135,3 +135,34 @@ def test_noise_bursts_are_seeded_and_stay_in_free_space_phases():
     assert np.array_equal(p("grasp", label), label)
     off = p("approach", label) - label
     assert np.linalg.norm(off[:3]) == pytest.approx(0.015) and not off[3:].any()
+
+
+def test_drift_holds_a_steady_offset_through_the_descent_and_the_carry():
+    label = np.r_[0.0, 0.0, -0.01, 0.0, 0.0, 0.0, 1.0]
+    p = Perturber(DriftParams(start_probability=1.0, burst_steps=(5, 5)), seed=3)
+    offsets = [p("descend", label) - label for _ in range(5)]
+    size = np.linalg.norm(offsets[0][:3])
+    assert 0.004 <= size <= 0.012 and not offsets[0][3:].any()
+    assert all(np.array_equal(o, offsets[0]) for o in offsets)  # one direction for the drift
+    assert not np.array_equal(p("carry", label) - label, offsets[0])  # the next drift: a new one
+    assert np.array_equal(p("grasp", label), label)  # never while the hand closes or opens
+    assert np.array_equal(p("release", label), label)
+
+
+@pytest.mark.parametrize("name,seed", [("twin-object/cube_bowl", 5), ("twin-long/stack_then_bowl", 6)])
+def test_expert_recovers_from_drift(fast_model, name, seed):
+    """Drift reads the phase from the state (its `sync`): the expert still solves the task."""
+    sim = TwinSim(fast_model, TASKS[name], seed)
+    result = run_episode(sim, Expert(), max_sim_s=40.0 * len(TASKS[name].stages),
+                         noise=DriftParams(start_probability=0.2))
+    assert result.success, result
+    assert result.perturbed_steps >= 10
+
+
+def test_the_cli_offers_every_noise_kind():
+    import argparse
+    from agent.commands.twin_cmd import add_noise_kind_argument
+    parser = argparse.ArgumentParser()
+    add_noise_kind_argument(parser)
+    choices = next(a.choices for a in parser._actions if a.dest == "noise_kind")
+    assert set(choices) == set(NOISE_KINDS)

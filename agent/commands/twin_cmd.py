@@ -38,6 +38,7 @@ def add_commands(sub) -> None:
     rec.add_argument("--workers", type=int, default=workers)
     rec.add_argument("--noise", type=float, default=0.3,
                      help="fraction of episodes with noise injection (perturb and recover)")
+    add_noise_kind_argument(rec)
     rec.add_argument("--seed", type=int, default=1000)
     rec.add_argument("--width", type=int, default=640, help="camera width, px")
     rec.add_argument("--height", type=int, default=480, help="camera height, px")
@@ -66,6 +67,14 @@ def add_commands(sub) -> None:
 
 NO_TURN_HELP = ("the expert keeps the ready pose's yaw instead of turning the hand to the "
                 "object's (sim_twin.expert.ExpertParams.turn)")
+
+
+def add_noise_kind_argument(parser) -> None:
+    """`--noise-kind` (sim_twin.rollout.NOISE_KINDS; named here so the CLI needs no MuJoCo)."""
+    parser.add_argument("--noise-kind", default="bursts", choices=("bursts", "drift"),
+                        help="bursts: short pushes in free space (default); drift: longer steady "
+                             "offsets in every moving phase, the descent and the carry included, "
+                             "the expert's phase read from the state")
 
 
 def add_policy_arguments(parser) -> None:
@@ -146,7 +155,8 @@ def _record(args) -> int:
     report = _twin_module("record").record(
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
-        physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn)
+        physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
+        noise_kind=args.noise_kind)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "
