@@ -175,11 +175,15 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                             lambda step: render(step)[1], oracle)
     limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
-                         noise=NOISE_KINDS[job.noise_kind]() if job.noise and actor is None else None,
+                         noise=(NOISE_KINDS[job.noise_kind]() if job.noise and actor is None
+                                else None),
                          observer=observe, actor=actor)
     if not records or (actor is None and not result.success):
         return None
-    reasoning = labeler.label(records, planned_path=actor is not None)
+    # GRIPPER POSITION's next points: where the expert's labels lead, wherever someone else (a
+    # policy, the noise) moved the arm; the executed path would show the push, not the fix.
+    reasoning = labeler.label(records,
+                              planned_path=actor is not None or result.perturbed_steps > 0)
     f224 = np.stack(frames224)
     return EpisodeData(
         task=job.task, instruction=task.instruction, seed=seed, images_jpeg=jpegs,

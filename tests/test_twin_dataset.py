@@ -162,6 +162,40 @@ def test_planned_path_labels_follow_the_experts_labels_not_the_executed_path():
         assert np.abs(points - np.round(cam.project(np.array(expect)))).max() <= 1, planned
 
 
+def test_drifted_demonstrations_label_the_experts_path_not_the_pushed_one(tmp_path):
+    """`--noise-kind drift`: the executed path is pushed off the labels' for several steps at a
+    time; GRIPPER POSITION's next points are where the expert's labels lead from each step's
+    TCP (the fix), not the TCP's next positions (the push)."""
+    from sim_twin.annotate import GRIPPER_POINTS
+    from sim_twin.record import record
+    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
+    from sim_twin.serve import choose_gl
+    from sim_twin.sim import TwinSim
+    from sim_twin.tasks import get_task
+    choose_gl()
+    out = tmp_path / "drift"
+    report = record("twin-object", 1, str(out), workers=1, width=W, height=H,
+                    noise_fraction=1.0, seed0=11, progress=False, noise_kind="drift")
+    assert report["episodes_written"] == 1
+    meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    assert meta["noise_kind"] == "drift" and meta["perturbed_steps"] >= 5
+    t = dataset.read_table(dataset.episode_paths(out)[0],
+                           ["action", "action.executed", "observation.state", "reasoning"])
+    label, tcp = np.array(t["action"]), np.array(t["observation.state"])[:, :3]
+    assert (np.abs(label - np.array(t["action.executed"])).max(axis=1) > 1e-6).sum() >= 5
+    ep = TwinSim(build_model(500, W, H), get_task(meta["twin_task"]), meta["seed"]).episode
+    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
+    n, worst, pushed = len(label), 0.0, 0.0
+    for i, text in enumerate(t["reasoning"]):
+        points = np.array(ecot.parse_gripper(ecot.parse_trace(text).get(ecot.GRIPPER)))
+        idx = [min(i + k, n - 1) for k in range(GRIPPER_POINTS)]
+        planned = tcp[i] + np.cumsum([np.zeros(3)] + [label[j, :3] for j in idx[:-1]], 0)
+        worst = max(worst, np.abs(points - np.round(cam.project(planned))).max())
+        pushed = max(pushed, np.abs(points - np.round(cam.project(tcp[idx]))).max())
+    assert worst <= 1, worst
+    assert pushed > 2, pushed  # the executed path is another one: the check can tell them apart
+
+
 def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     """`record --policy`: the shipped twin policy drives (the expert on --expert-prob of the
     steps), every step is labelled with the expert's action and ECoT reasoning, and the episode

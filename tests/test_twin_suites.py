@@ -149,7 +149,8 @@ def test_drift_holds_a_steady_offset_through_the_descent_and_the_carry():
     assert np.array_equal(p("release", label), label)
 
 
-@pytest.mark.parametrize("name,seed", [("twin-object/cube_bowl", 5), ("twin-long/stack_then_bowl", 6)])
+@pytest.mark.parametrize("name,seed", [("twin-object/cube_bowl", 5),
+                                       ("twin-long/stack_then_bowl", 6)])
 def test_expert_recovers_from_drift(fast_model, name, seed):
     """Drift reads the phase from the state (its `sync`): the expert still solves the task."""
     sim = TwinSim(fast_model, TASKS[name], seed)
