@@ -344,6 +344,7 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
                                 force_upto=ecot.MOVE)
     assert forced["n"] == 3 and forced["subtask_acc"] == 1.0
     assert forced["boxes_scored"] == 3 and forced["box_px"] == 0.0
+    assert forced["small_found"] == 1.0 and forced["large_found"] == 1.0  # the given boxes
     with pytest.raises(ValueError, match="not a reasoning tag"):
         free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)
 

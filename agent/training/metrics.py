@@ -60,8 +60,12 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
-    """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "no_action", "n"}: greedy generation
-    of the whole trace and action on `max_steps` evenly spaced recorded steps. `force_upto`
+    """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
+    "no_action", "n"}: greedy generation of the whole trace and action on `max_steps` evenly
+    spaced recorded steps. `small_found` / `large_found`: the share of the demonstration's
+    objects (boxes under / from `SMALL_BOX_PX` wide: the cubes, the bar, the can against the
+    bowl and the plate) for which the model lists one of that name whose centre is within
+    `FOUND_PX` of it (box_px only scores lists whose names all match). `force_upto`
     (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
     lets the model write the rest: which reasoning step the action's error comes from."""
     import torch
@@ -82,6 +86,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     steps = [s for ep in episodes for s in ep]
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
     err, grip, subtask, box, missing = [], [], [], [], 0
+    found: dict[str, list[bool]] = {"small": [], "large": []}
     with torch.no_grad():
         for s in steps:
             prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
@@ -108,6 +113,9 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             a, b = (sorted(ecot.parse_boxes(t.get(ecot.VISIBLE))) for t in (mine, truth))
             if a and len(a) == len(b) and [n for n, _ in a] == [n for n, _ in b]:
                 box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
+            for name, xy in b:
+                size = "small" if xy[2] - xy[0] < SMALL_BOX_PX else "large"
+                found[size].append(any(n == name and _centre_px(x, xy) <= FOUND_PX for n, x in a))
             if len(out) < k + 8:
                 missing += 1
                 continue
@@ -116,7 +124,16 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             grip.append((pred[6] > 0.5) == (s.action_norm[6] > 0.5))
     mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
-            "box_px": mean(box), "boxes_scored": len(box), "no_action": missing, "n": len(steps)}
+            "box_px": mean(box), "boxes_scored": len(box), "small_found": mean(found["small"]),
+            "large_found": mean(found["large"]), "no_action": missing, "n": len(steps)}
+
+
+SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
+FOUND_PX = 6.0     # about 2 cm on the table
+
+
+def _centre_px(a, b) -> float:
+    return float(np.hypot((a[0] + a[2] - b[0] - b[2]) / 2, (a[1] + a[3] - b[1] - b[3]) / 2))
 
 
 def _proprio_dims(model) -> tuple[int, ...]:
