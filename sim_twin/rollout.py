@@ -9,7 +9,7 @@ recovers. The *label* stays the expert's clean action, so demonstrations cover o
 with corrective labels.
 
 Drift (`DriftParams`, session 10): longer runs of a steady offset (several steps of a few mm
-each, up to ~10 cm in all) in every moving phase, the descent and the carry included, with the
+each, up to 12 cm in all) in every moving phase, the descent and the carry included, with the
 expert's phase read from the state (`Expert.sync`) as in a relabelled policy rollout. It puts
 the arm where a learned policy's own errors take it (low beside the object, the load off its
 line) with the expert's corrections as the labels, at the recorder's cost rather than a policy
@@ -52,9 +52,6 @@ class NoiseParams:
     seed_offset: int = 7919  # the burst generator's seed is the episode's seed + this
     sync: bool = False  # the bursts stay in free space: the expert's own machine keeps up
 
-    def perturber(self, seed: int) -> "Perturber":
-        return Perturber(self, seed)
-
 
 @dataclass(frozen=True)
 class DriftParams:
@@ -64,9 +61,6 @@ class DriftParams:
     phases: tuple[str, ...] = ("approach", "descend", "lift", "carry", "lower", "retreat")
     seed_offset: int = 104729
     sync: bool = True  # a drift in the descent or the carry can outrun the phase machine
-
-    def perturber(self, seed: int) -> "Perturber":
-        return Perturber(self, seed)
 
 
 NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams}
@@ -116,7 +110,7 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
     being relabelled by the expert, DAgger-style); the label is still the expert's, its phase
     read from the state each step (`Expert.sync`; `sync=True` does that without an actor)."""
     expert.reset()
-    perturb = noise.perturber(sim.seed) if noise is not None else None
+    perturb = Perturber(noise, sim.seed) if noise is not None else None
     sync = sync or (noise is not None and noise.sync)
     perturbed = 0
     start = sim.start_cartesian()
