@@ -174,9 +174,9 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         actor = PolicyActor(w.reasoner, w.policy, task.instruction, seed,
                             lambda step: render(step)[1], oracle)
     limit_s = (w.policy.stage_s if actor is not None else 40.0) * len(task.stages)
+    noisy = job.noise and actor is None  # a policy rollout is perturbed by the policy
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
-                         noise=(NOISE_KINDS[job.noise_kind]() if job.noise and actor is None
-                                else None),
+                         noise=NOISE_KINDS[job.noise_kind]() if noisy else None,
                          observer=observe, actor=actor)
     if not records or (actor is None and not result.success):
         return None
@@ -190,8 +190,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         images_224_jpeg=jpegs224, state=np.stack(states), action=np.stack(labels),
         action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
         image_stats={IMAGE_224_KEY: _image_stats(f224)},
-        extra={"suite": job.suite, "noise": job.noise and actor is None, "turn": job.turn,
-               **({"noise_kind": job.noise_kind} if job.noise and actor is None else {}),
+        extra={"suite": job.suite, "noise": noisy, "turn": job.turn,
+               **({"noise_kind": job.noise_kind} if noisy else {}),
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,

@@ -5,7 +5,8 @@ ground-truth trace in the context), decoded and compared with the label.
 Free-running (`--free`): the model writes its own trace greedily, as in closed loop, then its
 action; this is the figure that predicts closed-loop behaviour (a wrong "the cube is held" in the
 model's own trace takes its action with it). It also scores the trace: the subtask against the
-demonstration's and the mean pixel error of the VISIBLE OBJECTS boxes.
+demonstration's, the mean pixel error of the VISIBLE OBJECTS boxes, and the share of small and
+large objects the model places (a box of the right name within FOUND_PX).
 
 `python -m agent.training.metrics --checkpoint DIR --data DIR [--episodes -8:] [--free]`"""
 
@@ -15,6 +16,9 @@ import argparse
 import json
 
 import numpy as np
+
+SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
+FOUND_PX = 6.0     # about 2 cm on the table
 
 
 def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 256,
@@ -126,10 +130,6 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
             "box_px": mean(box), "boxes_scored": len(box), "small_found": mean(found["small"]),
             "large_found": mean(found["large"]), "no_action": missing, "n": len(steps)}
-
-
-SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
-FOUND_PX = 6.0     # about 2 cm on the table
 
 
 def _centre_px(a, b) -> float:
