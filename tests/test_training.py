@@ -382,3 +382,43 @@ def test_proprio_trains_exports_and_noises_only_the_position(tiny_data, tmp_path
     free = free_running_error(str(tmp_path / "p" / "export"), str(tiny_data), [0], max_steps=2,
                               max_new_tokens=4)
     assert free["n"] == 2
+
+
+def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data, tmp_path):
+    """--vision-only: the auxiliary heads train the vision tower, the decoder is --init-from's
+    bit for bit, the log has the heads' losses and no trace tags, and the plot is drawn;
+    --freeze-vision then trains the decoder and leaves that tower as it was. Both refuse the
+    combinations that would train nothing or something they do not say."""
+    import torch
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.training.cli import run
+    from agent.training.report import read_log
+    aux = dict(box_weight=0.5, state_weight=1.0, point_weight=1.0)
+    assert run(_args(tiny_data, tmp_path / "base", steps=2)) == 0
+    base = TwinPolicy.load(tmp_path / "base" / "export")
+    assert run(_args(tiny_data, tmp_path / "vis", steps=4, vision_only=True,
+                     init_from=str(tmp_path / "base" / "export"), **aux)) == 0
+    vis = TwinPolicy.load(tmp_path / "vis" / "export")
+    for (k, a), b in zip(base.llm.state_dict().items(), vis.llm.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert any(not torch.equal(a, b) for a, b in zip(base.vision.state_dict().values(),
+                                                     vis.vision.state_dict().values()))
+    log = read_log(tmp_path / "vis" / "log.jsonl")
+    rows = [r for r in log if "loss" in r]
+    assert rows and all(r["loss_by_tag"] == {} and r["point_loss"] > 0 for r in rows)
+    assert any("val_point_px" in r for r in log)
+    assert (tmp_path / "vis" / "loss.png").stat().st_size > 0
+    assert run(_args(tiny_data, tmp_path / "dec", steps=3, freeze_vision=True,
+                     init_from=str(tmp_path / "vis" / "export"))) == 0
+    dec = TwinPolicy.load(tmp_path / "dec" / "export")
+    for (k, a), b in zip(vis.vision.state_dict().items(), dec.vision.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert any(not torch.equal(a, b) for a, b in zip(vis.llm.state_dict().values(),
+                                                     dec.llm.state_dict().values()))
+    with pytest.raises(ValueError, match="auxiliary heads alone"):
+        run(_args(tiny_data, tmp_path / "e", steps=1, vision_only=True))
+    with pytest.raises(ValueError, match="nothing would train"):
+        run(_args(tiny_data, tmp_path / "f", steps=1, vision_only=True, freeze_vision=True,
+                  **aux))
+    with pytest.raises(ValueError, match="stays fixed"):
+        run(_args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True, box_weight=0.5))

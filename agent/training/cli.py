@@ -65,6 +65,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "reasoning worker reads them from the executor's status")
     p.add_argument("--proprio-noise-m", type=float, default=TrainConfig.proprio_noise_m,
                    help="with --proprio: Gaussian noise (m) on the TCP position input in training")
+    p.add_argument("--vision-only", action="store_true",
+                   help="train the vision tower alone on the auxiliary heads (needs a --box-, "
+                        "--point- or --state-weight > 0); no decoder pass, so a larger "
+                        "--batch-size and many epochs are cheap; the export keeps the decoder "
+                        "of --init-from")
+    p.add_argument("--freeze-vision", action="store_true",
+                   help="keep the vision tower as --init-from has it (a --vision-only run's "
+                        "export); the auxiliary heads are off")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")

@@ -69,6 +69,11 @@ class TrainConfig:
     proprio: bool = False        # the policy takes the arm's TCP x, y, z and the hand's opening
                                  # (observation.state) as one more input after the image
     proprio_noise_m: float = 0.005  # with proprio: Gaussian noise (m) on the TCP position input
+    vision_only: bool = False    # train the vision tower alone on the auxiliary heads (box, point,
+                                 # state), no decoder pass: ~10x the images a second, for the
+                                 # many epochs the tower's small-object places need (session 11)
+    freeze_vision: bool = False  # keep the vision tower as it starts (--init-from a vision-only
+                                 # run): the decoder, projector and proprio embedding train
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -160,12 +165,23 @@ class Trainer:
         for key in ("box_weight", "state_weight", "point_weight"):
             if not getattr(cfg, key) >= 0:
                 raise ValueError(f"{key} = {getattr(cfg, key)}: a loss weight is >= 0 (0: off)")
-        if cfg.box_weight > 0 or cfg.state_weight > 0 or cfg.point_weight > 0:
+        any_aux = cfg.box_weight > 0 or cfg.state_weight > 0 or cfg.point_weight > 0
+        if cfg.vision_only and not any_aux:
+            raise ValueError("vision_only: the tower trains on the auxiliary heads alone; set "
+                             "--box-weight, --point-weight or --state-weight > 0")
+        if cfg.vision_only and cfg.freeze_vision:
+            raise ValueError("vision_only and freeze_vision: nothing would train; pick one")
+        if cfg.freeze_vision and any_aux:
+            raise ValueError("freeze_vision: the auxiliary heads train the vision tower, which "
+                             "stays fixed; set --box-weight, --point-weight, --state-weight to 0")
+        if any_aux:
             self._init_aux(train)
         self.init_parts: list[str] = []
         if cfg.init_from:
             self._init_from(cfg.init_from)
-        params = list(self.model.named_parameters())
+        if cfg.freeze_vision:
+            self.model.vision.requires_grad_(False)
+        params = [(n, p) for n, p in self.model.named_parameters() if p.requires_grad]
         if self.aux is not None:
             params += [(f"aux.{n}", p) for n, p in self.aux.named_parameters()]
         decay = [p for n, p in params if p.ndim >= 2]
@@ -299,12 +315,17 @@ class Trainer:
         for group in self.opt.param_groups:
             group["lr"] = lr_at(self.cfg, self.step)
         batch = self.batcher.sample()
-        loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
         self.last_aux = {}
-        total = loss
-        if self.aux is not None:
-            extra, self.last_aux = self.aux_losses(batch)
-            total = loss + extra
+        if self.cfg.vision_only:
+            loss, sums, counts, tokens = self.vision_losses(batch)
+            total = loss
+        else:
+            loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight,
+                                                self.cfg.bf16)
+            total = loss
+            if self.aux is not None:
+                extra, self.last_aux = self.aux_losses(batch)
+                total = loss + extra
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         params = [p for g in self.opt.param_groups for p in g["params"]]
@@ -312,6 +333,17 @@ class Trainer:
         self.opt.step()
         self.step += 1
         return float(loss.detach()), sums, counts, tokens
+
+    def vision_losses(self, batch):
+        """`losses`' tuple for a vision-only step: the auxiliary heads' weighted sum as the
+        loss (each part in `last_aux`), no trace groups, the image tokens as the tokens run."""
+        import torch
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            self.model.vision(batch["pixel_values"])  # the hook keeps the tokens
+        loss, self.last_aux = self.aux_losses(batch)
+        zeros = torch.zeros(len(D.GROUPS))
+        return loss, zeros, zeros.clone(), \
+            self.model_cfg.num_patch_tokens * batch["pixel_values"].shape[0]
 
     def validate(self, max_items: int = 64) -> dict:
         import torch
@@ -327,13 +359,19 @@ class Trainer:
             for i in range(0, len(pick), self.cfg.batch_size):
                 batch = D.collate(self.enc, [(s, None) for s in pick[i:i + self.cfg.batch_size]],
                                   None, self.batcher.targets, self.batcher.proprio_dims)
-                loss, s, c, _ = losses(self.model, batch, self.cfg.action_weight, self.cfg.bf16)
+                if self.cfg.vision_only:
+                    loss, s, c, _ = self.vision_losses(batch)
+                    aux.append(self.last_aux)
+                else:
+                    loss, s, c, _ = losses(self.model, batch, self.cfg.action_weight,
+                                           self.cfg.bf16)
+                    if self.aux is not None:
+                        aux.append(self.aux_losses(batch)[1])
                 sums += s
                 counts += c
                 total, n = total + float(loss), n + 1
-                if self.aux is not None:
-                    aux.append(self.aux_losses(batch)[1])
         self.model.train()
+        self.last_aux = {}
         out = {"val_loss": round(total / n, 4), "val_loss_by_tag": by_tag(sums, counts)}
         for key in (aux[0] if aux else {}):
             out[f"val_{key}"] = round(float(np.mean([a[key] for a in aux])), 4)
