@@ -408,13 +408,24 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
     assert rows and all(r["loss_by_tag"] == {} and r["point_loss"] > 0 for r in rows)
     assert any("val_point_px" in r for r in log)
     assert (tmp_path / "vis" / "loss.png").stat().st_size > 0
-    assert run(_args(tiny_data, tmp_path / "dec", steps=3, freeze_vision=True,
+    assert run(_args(tiny_data, tmp_path / "dec", steps=3, freeze_vision=True, image_pos=True,
                      init_from=str(tmp_path / "vis" / "export"))) == 0
     dec = TwinPolicy.load(tmp_path / "dec" / "export")
     for (k, a), b in zip(vis.vision.state_dict().items(), dec.vision.state_dict().values()):
         assert torch.equal(a, b), k
     assert any(not torch.equal(a, b) for a, b in zip(vis.llm.state_dict().values(),
                                                      dec.llm.state_dict().values()))
+    from agent.reasoner.models.twin import grid_embedding
+    assert dec.cfg.image_pos and not torch.equal(dec.image_pos, grid_embedding(dec.cfg))  # trained
+    from agent.training.loop import Trainer, TrainConfig
+    from agent.training.data import load_data
+    from transformers import PreTrainedTokenizerFast
+    episodes, stats, _, _ = load_data(str(tiny_data))
+    again = Trainer(TrainConfig(data=str(tiny_data), out=str(tmp_path / "h"), hidden=64,
+                                layers=1, threads=1, image_pos=True,
+                                init_from=str(tmp_path / "dec" / "export")), episodes, stats,
+                    PreTrainedTokenizerFast.from_pretrained(tmp_path / "dec" / "tokenizer"))
+    assert "image_pos" in again.init_parts and torch.equal(again.model.image_pos, dec.image_pos)
     with pytest.raises(ValueError, match="auxiliary heads alone"):
         run(_args(tiny_data, tmp_path / "e", steps=1, vision_only=True))
     with pytest.raises(ValueError, match="nothing would train"):

@@ -65,6 +65,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "reasoning worker reads them from the executor's status")
     p.add_argument("--proprio-noise-m", type=float, default=TrainConfig.proprio_noise_m,
                    help="with --proprio: Gaussian noise (m) on the TCP position input in training")
+    p.add_argument("--image-pos", action="store_true",
+                   help="add a learned embedding of each image token's grid place to the "
+                        "decoder's image inputs (where each patch is; the rotary positions do "
+                        "not carry it)")
     p.add_argument("--vision-only", action="store_true",
                    help="train the vision tower alone on the auxiliary heads (needs a --box-, "
                         "--point- or --state-weight > 0); no decoder pass, so a larger "

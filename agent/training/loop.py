@@ -72,6 +72,8 @@ class TrainConfig:
     vision_only: bool = False    # train the vision tower alone on the auxiliary heads (box, point,
                                  # state), no decoder pass: ~10x the images a second, for the
                                  # many epochs the tower's small-object places need (session 11)
+    image_pos: bool = False      # a learned embedding of each image token's grid place after the
+                                 # projector (TwinConfig.image_pos; session 11)
     freeze_vision: bool = False  # keep the vision tower as it starts (--init-from a vision-only
                                  # run): the decoder, projector and proprio embedding train
 
@@ -157,7 +159,7 @@ class Trainer:
             self.batcher.proprio_dims, self.batcher.proprio_noise_m = dims, cfg.proprio_noise_m
         self.model_cfg = replace(TwinConfig(), vocab_size=len(tokenizer), hidden=cfg.hidden,
                                  layers=cfg.layers, heads=heads, intermediate=4 * cfg.hidden,
-                                 vision_stem=cfg.vision_stem,
+                                 vision_stem=cfg.vision_stem, image_pos=cfg.image_pos,
                                  patch_px=32 if cfg.vision_stem == "conv" else 28, **proprio)
         self.model = TwinPolicy(self.model_cfg).train()
         self.aux, self.box_names, self._vision_out = None, [], {}
@@ -247,6 +249,9 @@ class Trainer:
             if a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a):
                 getattr(self.model, part).load_state_dict(b)
                 self.init_parts.append(part)
+        if self.model.image_pos is not None and src.image_pos is not None:
+            self.model.image_pos.data.copy_(src.image_pos.data)
+            self.init_parts.append("image_pos")
 
     @property
     def n_params(self) -> int:

@@ -14,6 +14,7 @@ after BOS (as OpenVLA does) and returns logits and, with labels, the loss (image
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -48,6 +49,12 @@ class TwinConfig:
     proprio_dims: int = 0
     proprio_mean: tuple[float, ...] = ()
     proprio_std: tuple[float, ...] = ()
+    # A learned embedding of each image token's place on the grid, added to the projector's
+    # output (session 11). Under the decoder's rotary positions an attended token's value
+    # carries no place, and a linear probe reads the column from the tower's features no
+    # better than chance; this gives the decoder where each patch is (VISIBLE OBJECTS' numbers,
+    # the object's side). Off in the checkpoints before it.
+    image_pos: bool = False
 
     def __post_init__(self):
         for key in ("proprio_mean", "proprio_std"):  # a JSON list -> a tuple
@@ -168,12 +175,15 @@ class TwinPolicy(nn.Module):
         self.vision = TwinVision(cfg)
         self.projector = Projector(cfg.vision_width, cfg.hidden)
         self.proprio = ProprioEmbed(cfg) if cfg.proprio_dims else None
+        self.image_pos = nn.Parameter(grid_embedding(cfg)) if cfg.image_pos else None
         self.llm = LlamaForCausalLM(cfg.llama_config())
 
     def image_embeds(self, pixel_values: torch.Tensor, proprio=None) -> torch.Tensor:
         """[B, 3, 224, 224] normalised pixels (and [B, D] raw proprioception, for a policy that
         takes it) -> [B, num_image_tokens, hidden] decoder inputs."""
         img = self.projector(self.vision(pixel_values))
+        if self.image_pos is not None:
+            img = img + self.image_pos.to(img.dtype)
         if self.proprio is None:
             return img
         if proprio is None:
@@ -214,6 +224,8 @@ class TwinPolicy(nn.Module):
         vis.update({f"projector.{k}": v for k, v in self.projector.state_dict().items()})
         if self.proprio is not None:
             vis.update({f"proprio.{k}": v for k, v in self.proprio.state_dict().items()})
+        if self.image_pos is not None:
+            vis["image_pos"] = self.image_pos.detach()
         save_file({k: v.contiguous() for k, v in vis.items()}, str(out / "vision.safetensors"))
         self.llm.save_pretrained(out / "llm", safe_serialization=True)
         if tokenizer is not None:
@@ -238,8 +250,28 @@ class TwinPolicy(nn.Module):
         if model.proprio is not None:
             model.proprio.load_state_dict({k[8:]: v for k, v in state.items()
                                            if k.startswith("proprio.")})
+        if model.image_pos is not None:
+            if "image_pos" not in state:
+                raise ValueError(f"{d}: config.json says image_pos, vision.safetensors has none")
+            model.image_pos.data.copy_(state["image_pos"])
         model.llm = LlamaForCausalLM.from_pretrained(d / "llm", local_files_only=True, dtype=dtype)
         return model.to(dtype).eval()
+
+
+def grid_embedding(cfg: TwinConfig, scale: float = 0.5) -> torch.Tensor:
+    """[1, patches, hidden]: the image grid's row and column as sines and cosines at
+    geometric frequencies (half the width each), times `scale`: where `image_pos` starts."""
+    side = cfg.image_size_px // cfg.patch_px
+    quarter = cfg.hidden // 4
+    freq = torch.pow(torch.tensor(side * 2.0), -torch.arange(quarter) / max(1, quarter - 1))
+    rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+
+    def waves(v):
+        a = v.reshape(-1, 1).float() * freq * math.pi
+        return torch.cat([a.sin(), a.cos()], dim=1)
+    emb = torch.cat([waves(rows), waves(cols)], dim=1)
+    emb = torch.nn.functional.pad(emb, (0, cfg.hidden - emb.shape[1]))
+    return (emb * scale)[None]
 
 
 def preprocess(rgb_uint8, dtype=torch.float32) -> torch.Tensor:
