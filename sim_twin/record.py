@@ -28,6 +28,7 @@ import numpy as np
 from agent.reasoner.proprio import gripper_open01
 
 from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
+from .agreement import agreement
 from .expert import PHASES
 from .suites import resolve_suites
 
@@ -230,6 +231,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     bar = _progress(len(jobs), writer.next_index, progress)
     started, frames, skipped, cpu_s, solved = time.perf_counter(), 0, [], 0.0, []
     reached: list[set] = []  # each rollout's expert phases
+    moves: tuple[list, list] = ([], [])  # each rollout's executed actions and expert labels
     args = (width, height, jpeg_quality, physics_hz, policy)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
@@ -250,6 +252,9 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             frames += len(ep.action)
             solved.append(bool(ep.extra.get("success", True)))
             reached.append(set(ep.phase))
+            if policy is not None:
+                moves[0].append(ep.action_executed)
+                moves[1].append(ep.action)
             bar.update(1)
     finally:
         bar.close()
@@ -276,7 +281,9 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             # the policy brought about) reached each phase at least once.
             **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4),
                 "policy_phases_reached": {
-                    p: round(sum(p in r for r in reached) / max(1, len(reached)), 4) for p in PHASES}}
+                    p: round(sum(p in r for r in reached) / max(1, len(reached)), 4) for p in PHASES},
+                # and whether its moves go the expert's way on the states it reached.
+                "policy_agreement": agreement(*moves)}
                if policy is not None else {})}
 
 

@@ -212,6 +212,9 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     assert report["policy_success_rate"] == 0.0
     assert report["policy_phases_reached"]["approach"] == 1.0      # every episode starts there
     assert report["policy_phases_reached"]["done"] == 0.0
+    from sim_twin.agreement import agreement, load_rollouts
+    assert report["policy_agreement"]["all"]["steps"] == 15
+    assert report["policy_agreement"] == json.loads(json.dumps(agreement(*load_rollouts(out))))
     meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
     assert meta["policy_mode"] == "fast" and meta["success"] is False and not meta["noise"]
     assert meta["length"] == 15  # 3 simulated seconds at 5 Hz

@@ -142,6 +142,17 @@ def _proprio_dims(model) -> tuple[int, ...]:
     return OBSERVATION_STATE_DIMS if model.cfg.proprio_dims else ()
 
 
+def episode_indices(data_dir: str, spec: str) -> list[int]:
+    """`spec` (a python slice of episode indices, "-8:", or a comma list, "288,310") -> the
+    indices of the episodes recorded in `data_dir`."""
+    from pathlib import Path
+    n = len(list(Path(data_dir).glob("data/chunk-*/episode_*.parquet")))
+    if ":" in spec:
+        lo, _, hi = spec.partition(":")
+        return list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
+    return [int(x) for x in spec.split(",") if x.strip()]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
@@ -156,13 +167,7 @@ def main(argv=None) -> int:
                         "(e.g. 'VISIBLE OBJECTS:'), the model writes the rest")
     args = p.parse_args(argv)
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
-    from pathlib import Path
-    n = len(list(Path(args.data).glob("data/chunk-*/episode_*.parquet")))
-    if ":" in args.episodes:
-        lo, _, hi = args.episodes.partition(":")
-        idx = list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
-    else:
-        idx = [int(x) for x in args.episodes.split(",") if x.strip()]
+    idx = episode_indices(args.data, args.episodes)
     if args.free:
         print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48,
                                             force_upto=args.force_upto)))

@@ -1,0 +1,111 @@
+"""How far a policy's closed-loop moves agree with the expert's labels on the same states.
+
+A rollout recorded with `twin record --policy` holds, per step, what ran (`action.executed`: the
+policy's action, or the expert's where `--expert-prob` handed it the step) and the expert's label
+for the state reached (`action`). Per translation axis: `same_way`, the share of the steps on
+which the label moves more than `MIN_MOVE_M` that the executed move has the label's sign, and
+`corr`, the correlation of the two; for the gripper, the share of steps on the label's side of
+0.5. Each figure is given over all steps and over step windows (the first steps, from the ready
+pose every demonstration starts in, against the later ones, where the policy's own states are).
+
+`python -m sim_twin.agreement DIR [DIR ...] [--windows 0:10,10:30,30:]`"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+MIN_MOVE_M = 0.005
+AXES = ("x", "y", "z")
+WINDOWS = ((0, 10), (10, 30), (30, None))
+
+
+def agreement(executed: list[np.ndarray], labels: list[np.ndarray],
+              windows=WINDOWS, min_move_m: float = MIN_MOVE_M) -> dict:
+    """`executed`, `labels`: per rollout, (T, 7) arrays (dx, dy, dz in m, ..., gripper 0..1).
+    -> {"all": {...}, "steps a-b": {...}}, each {"x": {"same_way", "corr", "n"}, ..., "gripper":
+    share, "steps": n}; a figure without steps to score is None."""
+    if len(executed) != len(labels):
+        raise ValueError(f"{len(executed)} executed sequences against {len(labels)} label ones")
+    for e, lab in zip(executed, labels):
+        if np.shape(e) != np.shape(lab) or np.ndim(e) != 2 or np.shape(e)[1] < 7:
+            raise ValueError(f"executed {np.shape(e)} and labels {np.shape(lab)}: each rollout "
+                             f"needs two (T, 7) arrays of the same length")
+    out = {"all": _score(executed, labels, 0, None, min_move_m)}
+    for lo, hi in windows:
+        out[f"steps {lo}-{'' if hi is None else hi - 1}"] = _score(executed, labels, lo, hi,
+                                                                   min_move_m)
+    return out
+
+
+def _score(executed, labels, lo, hi, min_move_m) -> dict:
+    e = [np.asarray(x, float)[lo:hi] for x in executed]
+    lab = [np.asarray(x, float)[lo:hi] for x in labels]
+    e, lab = (np.concatenate(v) if v else np.zeros((0, 7)) for v in (e, lab))
+    res: dict = {"steps": int(len(e))}
+    for k, axis in enumerate(AXES):
+        moving = np.abs(lab[:, k]) > min_move_m
+        same = np.sign(e[moving, k]) == np.sign(lab[moving, k])
+        corr = None
+        if len(e) > 2 and e[:, k].std() > 0 and lab[:, k].std() > 0:
+            corr = round(float(np.corrcoef(e[:, k], lab[:, k])[0, 1]), 3)
+        res[axis] = {"same_way": round(float(same.mean()), 3) if moving.any() else None,
+                     "corr": corr, "n": int(moving.sum())}
+    res["gripper"] = (round(float(np.mean((e[:, 6] > 0.5) == (lab[:, 6] > 0.5))), 3)
+                      if len(e) else None)
+    return res
+
+
+def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Every episode's (action.executed, action) of a recorded dataset."""
+    from .dataset import episode_paths, read_table
+    executed, labels = [], []
+    for path in episode_paths(root):
+        t = read_table(path, ["action.executed", "action"])
+        executed.append(np.asarray(t["action.executed"], float))
+        labels.append(np.asarray(t["action"], float))
+    if not executed:
+        raise ValueError(f"{root}: no recorded episodes (data/chunk-*/episode_*.parquet)")
+    return executed, labels
+
+
+def parse_windows(spec: str) -> tuple[tuple[int, int | None], ...]:
+    """'0:10,30:' -> ((0, 10), (30, None)); ValueError names the bad part."""
+    out = []
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        lo, sep, hi = part.partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            w = (int(lo or 0), int(hi) if hi else None)
+        except ValueError:
+            raise ValueError(f"--windows: {part!r} is not a step range like 0:10 or 30:") from None
+        if w[1] is not None and w[1] <= w[0]:
+            raise ValueError(f"--windows: {part!r} is empty (its end is not after its start)")
+        out.append(w)
+    return tuple(out)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_twin.agreement",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("dirs", nargs="+", help="datasets recorded with twin record --policy")
+    p.add_argument("--windows", default="0:10,10:30,30:")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        windows = parse_windows(args.windows)
+        report = {}
+        for d in args.dirs:
+            report[d] = agreement(*load_rollouts(d), windows=windows)
+    except ValueError as e:
+        p.error(str(e))
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

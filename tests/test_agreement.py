@@ -1,0 +1,57 @@
+"""The closed-loop agreement of a policy's moves with the expert's labels (`sim_twin.agreement`)."""
+
+import numpy as np
+import pytest
+
+from sim_twin.agreement import agreement, main, parse_windows
+
+
+def _rollout(t: int, rng) -> np.ndarray:
+    a = np.zeros((t, 7))
+    a[:, :3] = rng.uniform(-0.02, 0.02, (t, 3))
+    a[:, 6] = rng.integers(0, 2, t)
+    return a
+
+
+def test_the_expert_itself_agrees_everywhere_and_its_mirror_nowhere():
+    rng = np.random.default_rng(0)
+    labels = [_rollout(40, rng), _rollout(25, rng)]
+    same = agreement(labels, labels)
+    assert same["all"]["steps"] == 65
+    for axis in "xyz":
+        assert same["all"][axis]["same_way"] == 1.0 and same["all"][axis]["corr"] == 1.0
+    assert same["all"]["gripper"] == 1.0
+    mirror = [np.c_[-lab[:, :6], 1 - lab[:, 6]] for lab in labels]
+    back = agreement(mirror, labels)
+    assert back["all"]["y"]["same_way"] == 0.0 and back["all"]["y"]["corr"] == -1.0
+    assert back["all"]["gripper"] == 0.0
+
+
+def test_windows_split_the_steps_and_small_label_moves_are_not_scored():
+    rng = np.random.default_rng(1)
+    labels = [_rollout(40, rng)]
+    labels[0][:10, 1] = 0.001                       # under 5 mm: not a move to agree with
+    executed = [labels[0].copy()]
+    executed[0][10:, 1] *= -1                        # sideways wrong after step 10
+    res = agreement(executed, labels)
+    assert res["steps 0-9"]["steps"] == 10 and res["steps 0-9"]["y"]["same_way"] is None
+    assert res["steps 0-9"]["y"]["n"] == 0
+    assert res["steps 10-29"]["y"]["same_way"] == 0.0 and res["steps 30-"]["steps"] == 10
+    assert res["steps 0-9"]["x"]["same_way"] == 1.0
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="same length"):
+        agreement([np.zeros((5, 7))], [np.zeros((4, 7))])
+    with pytest.raises(ValueError, match="executed sequences"):
+        agreement([np.zeros((5, 7))], [])
+    assert parse_windows("0:10, 30:") == ((0, 10), (30, None))
+    for bad in ("10", "a:b", "5:5"):
+        with pytest.raises(ValueError, match="--windows"):
+            parse_windows(bad)
+
+
+def test_the_command_refuses_a_directory_without_episodes(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main([str(tmp_path)])
+    assert "no recorded episodes" in capsys.readouterr().err
