@@ -48,6 +48,8 @@ class WorkerProcess:
         self.stop.set()
         self.proc.send_signal(signal.SIGTERM)
         self.out, _ = self.proc.communicate(timeout=60)
+        if exc[0] is not None:  # a failed check: show what the worker said (pytest captures it)
+            print(f"--- the worker's output ---\n{self.out[-4000:]}", file=sys.stderr)
         return False
 
     @property
@@ -86,14 +88,16 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
 
         cam = threading.Thread(target=camera, daemon=True)
         with WorkerProcess(path, stop) as proc:
-            deadline = time.monotonic() + 60
+            # The worker's start (torch, transformers, the model) took 48 s on 2 cores shared
+            # with a recorder's two workers; the first action comes after it.
+            deadline = time.monotonic() + 120
             while time.monotonic() < deadline and not actions:
                 bus.publish(keys.instruction, Instruction(1, "ep1", "Put the carrot in the pot",
                                                           time.time_ns(), True))
                 if not cam.is_alive():
                     cam.start()
                 time.sleep(0.5)
-            assert actions, "no action within 60 s"
+            assert actions, "no action within 120 s"
             wait_for(lambda: len(actions) >= 5, 30)
             n_before = len(traces)
             bus.publish(keys.instruction, Instruction(2, "ep2", "Open the drawer", time.time_ns(), True))
