@@ -433,3 +433,21 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
                   **aux))
     with pytest.raises(ValueError, match="stays fixed"):
         run(_args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True, box_weight=0.5))
+
+
+def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
+    """--precision: auto follows the CPU (bf16 emulated on AVX2 was ~7x slower than fp32);
+    --no-bf16 is fp32; the two contradicting is an error that names both."""
+    import torch
+    from agent.training import loop
+    from agent.training.cli import use_bf16
+    assert use_bf16("fp32") is False and use_bf16("bf16") is True
+    assert use_bf16("auto", no_bf16=True) is False and use_bf16("fp32", no_bf16=True) is False
+    for native in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        assert loop.native_bf16() is native and use_bf16("auto") is native
+    with pytest.raises(ValueError, match="--precision bf16 and --no-bf16"):
+        use_bf16("bf16", no_bf16=True)
+    with pytest.raises(ValueError, match="choose one of"):
+        use_bf16("fp16")

@@ -29,7 +29,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stale-prob", type=float, default=TrainConfig.stale_prob,
                    help="share of action-only examples conditioned on an earlier step's trace")
     p.add_argument("--threads", type=int, default=TrainConfig.threads)
-    p.add_argument("--no-bf16", action="store_true", help="fp32 instead of bf16 autocast")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="the autocast: bf16 or fp32; auto: bf16 where the CPU computes it "
+                        "natively (AVX512-BF16, AMX), else fp32 (emulated bf16 is several times "
+                        "slower)")
+    p.add_argument("--no-bf16", action="store_true", help="the same as --precision fp32")
     p.add_argument("--log-every", type=int, default=TrainConfig.log_every)
     p.add_argument("--ckpt-every", type=int, default=TrainConfig.ckpt_every)
     p.add_argument("--val-episodes", type=int, default=TrainConfig.val_episodes)
@@ -86,7 +90,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args) -> TrainConfig:
     names = {f.name for f in fields(TrainConfig)}
     kw = {k: v for k, v in vars(args).items() if k in names}
-    return TrainConfig(**kw, bf16=not args.no_bf16)
+    return TrainConfig(**kw, bf16=use_bf16(getattr(args, "precision", "auto"), args.no_bf16))
+
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def use_bf16(precision: str, no_bf16: bool = False) -> bool:
+    """--precision (and the older --no-bf16) -> whether to autocast to bf16; ValueError for a
+    contradiction or an unknown name."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+    if no_bf16:
+        if precision == "bf16":
+            raise ValueError("--precision bf16 and --no-bf16 contradict each other: pass one")
+        return False
+    if precision == "auto":
+        from .loop import native_bf16
+        return native_bf16()
+    return precision == "bf16"
 
 
 def _tokenizer(out: Path, episodes, resume: bool, init_from: str = ""):
@@ -119,7 +141,11 @@ def run(args) -> int:
     from .data import load_data
     from .loop import Trainer, by_tag
     from .report import plot_loss
-    cfg = config_from_args(args)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as e:
+        print(str(e), file=sys.stderr)
+        return 2
     out = Path(cfg.out)
     if (out / "state.pt").exists() and not args.resume:
         print(f"{out}/state.pt exists: pass --resume to continue, or choose another --out",
@@ -149,7 +175,7 @@ def run(args) -> int:
         _append(log_path, {"step": trainer.step, "resume": asdict(cfg), "time": time.time()})
     print(f"{len(episodes)} episodes ({trainer.n_train_steps} training steps, "
           f"{len(trainer.val)} held out), {trainer.n_params / 1e6:.2f} M parameters, "
-          f"loaded in {time.monotonic() - t_load:.0f} s; "
+          f"{'bf16' if cfg.bf16 else 'fp32'}, loaded in {time.monotonic() - t_load:.0f} s; "
           + (f"resumed at step {trainer.step}" if resumed else
              f"initialised from {cfg.init_from} ({', '.join(trainer.init_parts)})"
              if trainer.init_parts else "from scratch"), flush=True)

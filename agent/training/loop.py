@@ -41,7 +41,7 @@ class TrainConfig:
     stale_prob: float = 0.15     # share of action-only examples on an earlier step's trace
     seed: int = 0
     threads: int = 2             # torch intra-op threads
-    bf16: bool = True            # bf16 autocast on CPU
+    bf16: bool = True            # bf16 autocast on CPU (the command's default: `native_bf16()`)
     log_every: int = 10
     ckpt_every: int = 200
     val_episodes: int = 6        # episodes held out for the validation loss
@@ -101,6 +101,15 @@ def renumber(episodes):
         for s in ep:
             s.episode = ei
     return episodes
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX tiles). Elsewhere torch
+    emulates it: the conv tower's training step at batch 16 took 5.4-5.9 s under bf16 autocast
+    against 0.7-0.9 s in fp32 on an AVX2 EPYC."""
+    import torch
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def losses(model, batch, action_weight: float, bf16: bool):
