@@ -27,8 +27,8 @@ import numpy as np
 
 from agent.reasoner.proprio import gripper_open01
 
-from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
 from .agreement import agreement
+from .dataset import IMAGE_224_KEY, IMAGE_KEY, DatasetWriter, EpisodeData
 from .expert import PHASES
 from .suites import resolve_suites
 
