@@ -29,9 +29,7 @@ def grid_probe(model, pixel_values, ridge: float = RIDGE) -> dict:
                          f"rest), got {n}")
     with torch.no_grad():
         tower = model.vision(pixel_values)
-        dec = model.projector(tower)
-        if model.image_pos is not None:
-            dec = dec + model.image_pos.to(dec.dtype)
+        dec = model.project(tower)
     tokens = tower.shape[1]
     side = int(round(tokens ** 0.5))
     place = np.array([(k // side, k % side) for k in range(tokens)], float)

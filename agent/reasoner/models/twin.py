@@ -181,9 +181,7 @@ class TwinPolicy(nn.Module):
     def image_embeds(self, pixel_values: torch.Tensor, proprio=None) -> torch.Tensor:
         """[B, 3, 224, 224] normalised pixels (and [B, D] raw proprioception, for a policy that
         takes it) -> [B, num_image_tokens, hidden] decoder inputs."""
-        img = self.projector(self.vision(pixel_values))
-        if self.image_pos is not None:
-            img = img + self.image_pos.to(img.dtype)
+        img = self.project(self.vision(pixel_values))
         if self.proprio is None:
             return img
         if proprio is None:
@@ -192,6 +190,14 @@ class TwinPolicy(nn.Module):
         state = torch.as_tensor(proprio, dtype=torch.float32, device=img.device).reshape(
             img.shape[0], self.cfg.proprio_dims)
         return torch.cat([img, self.proprio(state).to(img.dtype)], dim=1)
+
+    def project(self, tower: torch.Tensor) -> torch.Tensor:
+        """The vision tower's tokens [B, patches, vision_width] -> the patches' decoder inputs
+        [B, patches, hidden]: the projector, plus the grid embedding where `image_pos`."""
+        img = self.projector(tower)
+        if self.image_pos is not None:
+            img = img + self.image_pos.to(img.dtype)
+        return img
 
     def inputs_embeds(self, input_ids, pixel_values, proprio=None) -> torch.Tensor:
         """The decoder's input: BOS, the image's embeddings, then the rest of `input_ids`."""
