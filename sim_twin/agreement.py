@@ -94,7 +94,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_twin.agreement",
                                 description=__doc__.splitlines()[0])
     p.add_argument("dirs", nargs="+", help="datasets recorded with twin record --policy")
-    p.add_argument("--windows", default="0:10,10:30,30:")
+    p.add_argument("--windows", default=",".join(f"{lo}:{'' if hi is None else hi}"
+                                                  for lo, hi in WINDOWS))
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         windows = parse_windows(args.windows)

@@ -55,3 +55,16 @@ def test_the_command_refuses_a_directory_without_episodes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path)])
     assert "no recorded episodes" in capsys.readouterr().err
+
+
+
+def test_the_command_scores_each_directory_over_the_default_windows(tmp_path, capsys, monkeypatch):
+    import json
+    import sim_twin.agreement as A
+    rng = np.random.default_rng(2)
+    labels = [_rollout(35, rng)]
+    monkeypatch.setattr(A, "load_rollouts", lambda root: (labels, labels))
+    assert main([str(tmp_path)]) == 0
+    report = json.loads(capsys.readouterr().out)[str(tmp_path)]
+    assert list(report) == ["all", "steps 0-9", "steps 10-29", "steps 30-"]
+    assert report["steps 30-"]["steps"] == 5
