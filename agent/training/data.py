@@ -113,6 +113,11 @@ def load_data(spec: str, max_episodes: int | None = None, counts: list[int] | No
     return episodes, stats, weights, taken
 
 
+def episode_files(root: str | Path) -> list[Path]:
+    """A recorded dataset's episode files, in index order."""
+    return sorted(Path(root).glob("data/chunk-*/episode_*.parquet"))
+
+
 def load_steps(root: str | Path, max_episodes: int | None = None,
                indices: list[int] | None = None, stats: dict | None = None
                ) -> tuple[list[list[Step]], dict]:
@@ -125,7 +130,7 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
     if stats is None:
         stats = json.loads((root / "dataset_statistics.json").read_text())
     act_stats = next(iter(stats.values()))["action"]
-    paths = sorted(root.glob("data/chunk-*/episode_*.parquet"))
+    paths = episode_files(root)
     paths = [paths[i] for i in indices if -len(paths) <= i < len(paths)] if indices else \
         paths[:max_episodes]
     if not paths:

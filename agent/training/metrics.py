@@ -145,8 +145,8 @@ def _proprio_dims(model) -> tuple[int, ...]:
 def episode_indices(data_dir: str, spec: str) -> list[int]:
     """`spec` (a python slice of episode indices, "-8:", or a comma list, "288,310") -> the
     indices of the episodes recorded in `data_dir`."""
-    from pathlib import Path
-    n = len(list(Path(data_dir).glob("data/chunk-*/episode_*.parquet")))
+    from .data import episode_files
+    n = len(episode_files(data_dir))
     if ":" in spec:
         lo, _, hi = spec.partition(":")
         return list(range(n))[slice(int(lo) if lo else None, int(hi) if hi else None)]
