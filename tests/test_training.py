@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import random
+import re
 from argparse import Namespace
 
 import numpy as np
@@ -55,6 +56,13 @@ def _args(data, out, steps, resume=False, **kw):
                 no_progress=True, stop_after=0)
     base.update(kw)
     return Namespace(**base)
+
+
+def _refused(capsys, args, match: str) -> None:
+    """The command refuses ARGS: exit status 2 and MATCH (a regex) in its stderr."""
+    from agent.training.cli import run
+    assert run(args) == 2
+    assert re.search(match, capsys.readouterr().err)
 
 
 def test_sequence_layout_matches_the_reasoner(tiny_data):
@@ -171,7 +179,7 @@ def test_shifted_labels_move_with_the_image(tiny_data):
         assert abs(gx - (112 + (px - 100) * scale)) <= 1 and abs(gy - (112 + (py - 100) * scale)) <= 1
 
 
-def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
+def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path, capsys):
     """--init-from: the new run's decoder starts as the checkpoint's (its tokenizer copied in);
     the vision tower is new; a decoder of another shape is refused, naming the flags."""
     import torch
@@ -193,9 +201,8 @@ def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path):
     assert all(torch.allclose(v1[k], v2[k], atol=1e-6) for k in v1)
     assert (tmp_path / "dst" / "tokenizer" / "tokenizer.json").read_text() == \
         (tmp_path / "src" / "export" / "tokenizer.json").read_text()
-    with pytest.raises(ValueError, match="--hidden/--layers"):
-        run(_args(tiny_data, tmp_path / "bad", steps=1, hidden=128,
-                  init_from=str(tmp_path / "src" / "export")))
+    _refused(capsys, _args(tiny_data, tmp_path / "bad", steps=1, hidden=128,
+                           init_from=str(tmp_path / "src" / "export")), "--hidden/--layers")
 
 
 def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
@@ -254,7 +261,7 @@ def test_point_targets_place_each_point_within_its_patch():
     assert not empty_mask.any() and not empty_off.any()
 
 
-def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path):
+def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path, capsys):
     from agent.training.cli import run
     from agent.training.report import read_log
     aux = dict(box_weight=0.5, state_weight=1.0, point_weight=1.0)
@@ -269,14 +276,13 @@ def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path
     resumed = [r for r in read_log(tmp_path / "b" / "log.jsonl") if "loss" in r]
     for key in ("box_loss", "state_loss", "point_loss"):
         assert [r[key] for r in resumed] == pytest.approx([r[key] for r in rows], abs=1e-4)
-    with pytest.raises(ValueError, match="auxiliary heads differ"):   # resumed without one
-        run(_args(tiny_data, tmp_path / "b", steps=8, resume=True, box_weight=0.5))
-    with pytest.raises(ValueError, match="shift_px"):
-        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, box_weight=0.5))
-    with pytest.raises(ValueError, match="point_weight > 0 with shift_px"):
-        run(_args(tiny_data, tmp_path / "c", steps=1, shift_px=2, point_weight=0.5))
-    with pytest.raises(ValueError, match="state_weight"):
-        run(_args(tiny_data, tmp_path / "d", steps=1, state_weight=-1.0))
+    _refused(capsys, _args(tiny_data, tmp_path / "b", steps=8, resume=True, box_weight=0.5),
+             "auxiliary heads differ")  # resumed without one
+    _refused(capsys, _args(tiny_data, tmp_path / "c", steps=1, shift_px=2, box_weight=0.5),
+             "shift_px")
+    _refused(capsys, _args(tiny_data, tmp_path / "c", steps=1, shift_px=2, point_weight=0.5),
+             "point_weight > 0 with shift_px")
+    _refused(capsys, _args(tiny_data, tmp_path / "d", steps=1, state_weight=-1.0), "state_weight")
 
 
 def test_state_targets_are_standardised_over_the_training_steps():
@@ -384,7 +390,8 @@ def test_proprio_trains_exports_and_noises_only_the_position(tiny_data, tmp_path
     assert free["n"] == 2
 
 
-def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data, tmp_path):
+def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data, tmp_path,
+                                                                      capsys):
     """--vision-only: the auxiliary heads train the vision tower, the decoder is --init-from's
     bit for bit, the log has the heads' losses and no trace tags, and the plot is drawn;
     --freeze-vision then trains the decoder and leaves that tower as it was. Both refuse the
@@ -426,13 +433,19 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
                                 init_from=str(tmp_path / "dec" / "export")), episodes, stats,
                     PreTrainedTokenizerFast.from_pretrained(tmp_path / "dec" / "tokenizer"))
     assert "image_pos" in again.init_parts and torch.equal(again.model.image_pos, dec.image_pos)
-    with pytest.raises(ValueError, match="auxiliary heads alone"):
-        run(_args(tiny_data, tmp_path / "e", steps=1, vision_only=True))
-    with pytest.raises(ValueError, match="nothing would train"):
-        run(_args(tiny_data, tmp_path / "f", steps=1, vision_only=True, freeze_vision=True,
-                  **aux))
-    with pytest.raises(ValueError, match="stays fixed"):
-        run(_args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True, box_weight=0.5))
+    _refused(capsys, _args(tiny_data, tmp_path / "e", steps=1, vision_only=True),
+             "auxiliary heads alone")
+    _refused(capsys, _args(tiny_data, tmp_path / "f", steps=1, vision_only=True,
+                           freeze_vision=True, **aux), "nothing would train")
+    _refused(capsys, _args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True,
+                           box_weight=0.5), "stays fixed")
+    # a tower that --init-from cannot give (another stem, or no checkpoint) would be frozen
+    # random: session 12's decoder run trained on one unnoticed
+    _refused(capsys, _args(tiny_data, tmp_path / "i", steps=1, freeze_vision=True,
+                           vision_stem="conv", init_from=str(tmp_path / "vis" / "export")),
+             "--vision-stem is not 'conv'")
+    _refused(capsys, _args(tiny_data, tmp_path / "j", steps=1, freeze_vision=True),
+             "no --init-from")
 
 
 def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):

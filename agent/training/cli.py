@@ -165,8 +165,12 @@ def run(args) -> int:
     (out / "episodes.json").write_text(json.dumps({"n_episodes": len(episodes),
                                                    "per_directory": counts}))
     tok = _tokenizer(out, episodes, args.resume, cfg.init_from)
-    trainer = Trainer(cfg, episodes, stats, tok, weights=weights)
-    resumed = args.resume and trainer.load_state()
+    try:  # the combinations the Trainer refuses, and a state.pt of another run's heads
+        trainer = Trainer(cfg, episodes, stats, tok, weights=weights)
+        resumed = args.resume and trainer.load_state()
+    except ValueError as e:
+        print(str(e), file=sys.stderr)
+        return 2
     log_path = out / "log.jsonl"
     if not resumed:
         log_path.unlink(missing_ok=True)

@@ -191,6 +191,13 @@ class Trainer:
         if cfg.init_from:
             self._init_from(cfg.init_from)
         if cfg.freeze_vision:
+            if "vision" not in self.init_parts:  # a fresh tower held fixed: random features
+                raise ValueError(
+                    "freeze_vision: the vision tower would stay as it starts, and "
+                    + (f"--init-from {cfg.init_from} has none of this run's shape (its "
+                       f"--vision-stem is not {cfg.vision_stem!r}?); pass its --vision-stem"
+                       if cfg.init_from else "no --init-from gives one: pass a trained tower's "
+                       "checkpoint"))
             self.model.vision.requires_grad_(False)
         params = [(n, p) for n, p in self.model.named_parameters() if p.requires_grad]
         if self.aux is not None:
