@@ -43,6 +43,42 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
                          EvalSettings(action_ttl_s=1.5, stop_after_s=2.5), tmp_path / "c")
 
 
+def test_the_ablation_reuses_table_1s_runs_of_the_same_mode_task_and_seed():
+    """With Table 1 running `ecot` and `fast` on the ablation's suite, the ablation's 1/1 and Fast
+    ECoT rows are those runs (not run twice); a row of another seed or suite still runs, and a
+    reused result reaches the ablation's summary under its own label."""
+    from agent.evaluation.ablation import ABLATION_ROWS
+    from agent.evaluation.plan import EvalSettings, make_jobs, reuse_results, split_reused
+    from agent.evaluation.report import summarize
+    registry = {"twin-object": {"twin-object/a": "", "twin-object/b": ""},
+                "twin-goal": {"twin-goal/c": ""}}
+    s = EvalSettings(episodes=3)
+    labels = {m: k for k, m in ABLATION_ROWS.items()}
+    table1 = make_jobs(registry, ["twin-object", "twin-goal"], ["ecot", "fast"], s)
+    ablation = make_jobs(registry, ["twin-object"], list(ABLATION_ROWS.values()), s, "ablation",
+                         labels)
+    run, reused = split_reused(table1, ablation)
+    assert {j.mode for j in reused} == {"ecot", "fast"} and len(reused) == 4  # 2 tasks each
+    assert {j.mode for j in run} == set(ABLATION_ROWS.values()) - {"ecot", "fast"}
+    assert len(run) + len(reused) == len(ablation)
+    other_seed = make_jobs(registry, ["twin-object"], ["ecot"], EvalSettings(episodes=3, seed=1),
+                           "ablation", labels)
+    assert split_reused(table1, other_seed) == (other_seed, [])
+    results = [{**_result(j.mode, j.suite, [j.mode == "fast"] * j.episodes, [100]), "task": j.task}
+               for j in table1]
+    copied = reuse_results(results, reused)
+    assert all(r["group"] == "ablation" and r["reused"] for r in copied)
+    table4 = summarize(results + copied, "ablation")
+    assert table4["fast"]["label"] == "Fast ECoT" and table4["fast"]["success_rate"] == 1.0
+    assert table4["ecot"]["label"] == "1/1" and table4["ecot"]["suites"]["twin-object"] == \
+        {"success_rate": 0.0, "episodes": 3}
+    assert summarize(results + copied, "table1")["ecot"]["suites"]["twin-goal"]["episodes"] == 3
+    from agent.evaluation.report import table4_md
+    assert "`fast` (Table 1's runs)" in table4_md(table4, {})
+    assert "`ecot-5step` (Table 1" not in table4_md(summarize(
+        [_result("ecot-5step", "twin-object", [True], [300], "ablation")], "ablation"), {})
+
+
 def test_suite_stages_match_the_twins_registry():
     """The evaluation's per-stage step budget knows the twin's multi-stage suites (the agent does
     not import sim_twin, so the table is its own)."""

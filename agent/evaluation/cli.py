@@ -60,7 +60,7 @@ def run(args) -> int:
     from agent.reasoner.schedulers import SCHEDULERS
     from .ablation import ABLATION_ROWS
     from .jobs import run_jobs
-    from .plan import estimate_s, list_tasks, make_jobs
+    from .plan import estimate_s, list_tasks, make_jobs, reuse_results, split_reused
     from .report import machine, summarize, write_report
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else \
         (lambda *a: print(*a, flush=True))
@@ -77,17 +77,21 @@ def run(args) -> int:
     registry = list_tasks()
     suites = _list(args.suites, MAIN_SUITES) + ([OOD_SUITE] if args.ood else [])
     jobs = make_jobs(registry, suites, modes, s)
-    skipped = {}
+    skipped, reused = {}, []
     if args.ablation:
         runnable = [m for m in ABLATION_ROWS.values() if m in SCHEDULERS]
         skipped = {m: "mode not registered in agent.reasoner.schedulers.SCHEDULERS (see "
                       "agent/evaluation/ablation.py)" for m in ABLATION_ROWS.values()
                    if m not in SCHEDULERS}
         labels = {m: k for k, m in ABLATION_ROWS.items()}
-        jobs += make_jobs(registry, [args.ablation_suite], runnable, s, "ablation", labels)
+        ablation, reused = split_reused(
+            jobs, make_jobs(registry, [args.ablation_suite], runnable, s, "ablation", labels))
+        jobs += ablation
     typical, worst = estimate_s(jobs, s, args.parallel)
     say(f"{len(jobs)} jobs ({sum(j.episodes for j in jobs)} episodes, {args.parallel} at once): "
         f"about {typical / 60:.0f} min, at most {worst / 60:.0f} min"
+        + (f"; the ablation's {', '.join(sorted({j.mode for j in reused}))} rows are Table 1's "
+           "runs" if reused else "")
         + (f"; then action faithfulness on {args.af_episodes} x {args.af_window} frames for "
            f"{args.af_modes}" if args.af else ""))
     if s.action_ttl_s > 0.5 or s.stop_after_s > 1.0:
@@ -96,12 +100,15 @@ def run(args) -> int:
     if args.dry_run:
         for j in jobs:
             say(f"  {j.group:<8} {j.mode:<20} {j.task:<42} x{j.episodes}")
+        for j in reused:
+            say(f"  {j.group:<8} {j.mode:<20} {j.task:<42} (Table 1's run)")
         return 0
     report_dir = Path(args.report) if args.report else None
     work = Path(args.work_dir) if args.work_dir else (
         report_dir / "jobs" if report_dir else Path(tempfile.mkdtemp(prefix="ecot-eval-")))
     t0 = time.monotonic()
     results = run_jobs(jobs, s, work, args.parallel, log=say)
+    results += reuse_results(results, reused)
     summary = {"modes": summarize(results, "table1")}
     if args.ablation:
         summary["ablation"] = summarize(results, "ablation")

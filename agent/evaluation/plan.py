@@ -102,6 +102,27 @@ def make_jobs(registry: dict, suites: list[str], modes: list[str], s: EvalSettin
     return jobs
 
 
+def split_reused(jobs: list[Job], extra: list[Job]) -> tuple[list[Job], list[Job]]:
+    """(the jobs of `extra` to run, those `jobs` already run): a job is the same run when its
+    mode, task, episode count and seed are (the ablation's `ecot` and `fast` rows, when Table 1
+    runs those modes on the ablation's suite)."""
+    have = {_run_key(j) for j in jobs}
+    return ([j for j in extra if _run_key(j) not in have],
+            [j for j in extra if _run_key(j) in have])
+
+
+def reuse_results(results: list[dict], reused: list[Job]) -> list[dict]:
+    """The results of `reused` (split_reused), copied from the runs that made them, under the
+    reused job's group and label."""
+    by_key = {(r["mode"], r["suite"], r["task"]): r for r in results if r["group"] == "table1"}
+    return [dict(by_key[(j.mode, j.suite, j.task)], group=j.group, label=j.label, reused=True)
+            for j in reused]
+
+
+def _run_key(j: Job) -> tuple:
+    return (j.mode, j.suite, j.task, j.episodes, j.seed)
+
+
 def max_steps(suite: str, s: EvalSettings) -> int:
     return s.max_steps_per_stage * SUITE_STAGES.get(suite, 1)
 

@@ -23,7 +23,8 @@ def summarize(results: list[dict], group: str) -> dict:
     out: dict[str, dict] = {}
     for r in (r for r in results if r["group"] == group):
         m = out.setdefault(r["mode"], {"suites": {}, "_eps": {}, "_ms": [], "errors": [],
-                                       "label": r.get("label", "")})
+                                       "label": r.get("label", ""), "reused": False})
+        m["reused"] |= bool(r.get("reused"))  # Table 1's runs, counted again in the ablation
         m["_eps"].setdefault(r["suite"], []).extend(r["episodes"])
         m["_ms"] += [s["ms"] for s in r["steps"] if s.get("ms") is not None]
         if r.get("error"):
@@ -74,7 +75,8 @@ def table4_md(ablation: dict, skipped: dict[str, str]) -> str:
         hi, lo = (hi, lo) if lo else (label, label)
         m = ablation.get(mode)
         cells = [_pct(m["success_rate"]), _lat(m)] if m else [f"not run: {skipped.get(mode, '')}", "–"]
-        rows.append(f"| {hi.replace('inf', '∞')} | {lo.replace('inf', '∞')} | `{mode}` | "
+        rows.append(f"| {hi.replace('inf', '∞')} | {lo.replace('inf', '∞')} | `{mode}`"
+                    + (" (Table 1's runs)" if m and m.get("reused") else "") + " | "
                     + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
