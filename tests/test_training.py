@@ -351,8 +351,18 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
     assert forced["n"] == 3 and forced["subtask_acc"] == 1.0
     assert forced["boxes_scored"] == 3 and forced["box_px"] == 0.0
     assert forced["small_found"] == 1.0 and forced["large_found"] == 1.0  # the given boxes
+    assert set(forced["same_way"]) == {"x", "y", "z"}
     with pytest.raises(ValueError, match="not a reasoning tag"):
         free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)
+
+
+def test_same_way_scores_only_the_axes_a_label_moves_along():
+    from agent.training.metrics import same_way
+    moves = [(np.array([0.01, -0.02, 0.0]), np.array([0.02, 0.01, 0.001])),  # x right, y wrong
+             (np.array([-0.01, 0.0, 0.03]), np.array([0.02, 0.03, 0.02])),   # x wrong, y still
+             (np.array([0.01, 0.01, -0.01]), np.array([0.004, 0.02, -0.02]))]  # x unscored, y right
+    assert same_way(moves) == {"x": 0.5, "y": 0.333, "z": 1.0}  # not moving is not the way
+    assert same_way([]) == {"x": None, "y": None, "z": None}
 
 
 def test_proprio_trains_exports_and_noises_only_the_position(tiny_data, tmp_path):

@@ -19,6 +19,7 @@ import numpy as np
 
 SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
 FOUND_PX = 6.0     # about 2 cm on the table
+MIN_MOVE_M = 0.005  # a label moves along an axis (for same_way; sim_twin.agreement's bound)
 
 
 def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 256,
@@ -65,7 +66,7 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
-    "no_action", "n"}: greedy generation of the whole trace and action on `max_steps` evenly
+    "same_way", "no_action", "n"}: greedy generation of the whole trace and action on `max_steps` evenly
     spaced recorded steps. `small_found` / `large_found`: the share of the demonstration's
     objects (boxes under / from `SMALL_BOX_PX` wide: the cubes, the bar, the can against the
     bowl and the plate) for which the model lists one of that name whose centre is within
@@ -90,6 +91,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     steps = [s for ep in episodes for s in ep]
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
     err, grip, subtask, box, missing = [], [], [], [], 0
+    moves: list[tuple[np.ndarray, np.ndarray]] = []  # (predicted, labelled) translation, m
     found: dict[str, list[bool]] = {"small": [], "large": []}
     with torch.no_grad():
         for s in steps:
@@ -124,12 +126,26 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                 missing += 1
                 continue
             pred = acts.decode(out[k + 1:k + 8])
-            err.append(np.abs(stats.unnormalize(pred)[:3] - stats.unnormalize(s.action_norm)[:3]))
+            moves.append((stats.unnormalize(pred)[:3], stats.unnormalize(s.action_norm)[:3]))
+            err.append(np.abs(moves[-1][0] - moves[-1][1]))
             grip.append((pred[6] > 0.5) == (s.action_norm[6] > 0.5))
     mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
             "box_px": mean(box), "boxes_scored": len(box), "small_found": mean(found["small"]),
-            "large_found": mean(found["large"]), "no_action": missing, "n": len(steps)}
+            "large_found": mean(found["large"]), "same_way": same_way(moves),
+            "no_action": missing, "n": len(steps)}
+
+
+def same_way(moves) -> dict[str, float | None]:
+    """{"x", "y", "z"}: of the steps whose label moves more than MIN_MOVE_M along an axis, the
+    share the prediction moves the same way (None: no such step). `moves`: (predicted,
+    labelled) translations in metres; the offline twin of the closed loop's agreement."""
+    out = {}
+    for i, axis in enumerate("xyz"):
+        pairs = [(p[i], t[i]) for p, t in moves if abs(t[i]) > MIN_MOVE_M]
+        out[axis] = round(float(np.mean([np.sign(p) == np.sign(t) for p, t in pairs])), 3) \
+            if pairs else None
+    return out
 
 
 def _centre_px(a, b) -> float:
