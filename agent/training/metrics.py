@@ -66,11 +66,12 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
-    "same_way", "no_action", "n"}: greedy generation of the whole trace and action on `max_steps` evenly
-    spaced recorded steps. `small_found` / `large_found`: the share of the demonstration's
-    objects (boxes under / from `SMALL_BOX_PX` wide: the cubes, the bar, the can against the
-    bowl and the plate) for which the model lists one of that name whose centre is within
-    `FOUND_PX` of it (box_px only scores lists whose names all match). `force_upto`
+    "same_way", "no_action", "n"}: greedy generation of the whole trace and action on
+    `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
+    demonstration's objects (boxes under / from `SMALL_BOX_PX` wide: the cubes, the bar, the
+    can against the bowl and the plate) for which the model lists one of that name whose centre
+    is within `FOUND_PX` of it (box_px only scores lists whose names all match). `same_way`:
+    per axis, the share of the labels' moves the action follows (`same_way()`). `force_upto`
     (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
     lets the model write the rest: which reasoning step the action's error comes from."""
     import torch
