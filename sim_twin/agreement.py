@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-MIN_MOVE_M = 0.005
+from agent.training.metrics import MIN_MOVE_M  # one bound for the offline and closed-loop figure
 AXES = ("x", "y", "z")
 WINDOWS = ((0, 10), (10, 30), (30, None))
 

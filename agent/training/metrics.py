@@ -19,7 +19,7 @@ import numpy as np
 
 SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
 FOUND_PX = 6.0     # about 2 cm on the table
-MIN_MOVE_M = 0.005  # a label moves along an axis (for same_way; sim_twin.agreement's bound)
+MIN_MOVE_M = 0.005  # a label moves along an axis: same_way here, sim_twin.agreement's too
 
 
 def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 256,
