@@ -205,6 +205,36 @@ def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path, capsys):
                            init_from=str(tmp_path / "src" / "export")), "--hidden/--layers")
 
 
+def test_number_embed_gives_number_tokens_their_values_order(tiny_data, tmp_path, capsys):
+    """--number-embed: every number token's row (with and without the byte-level space) gets
+    its value's waves, whose slowest sine rises with the value; no other row moves; a negative
+    scale is refused."""
+    import torch
+    from agent.training.cli import run
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.reasoner.tokenizer import number_token_values
+    from transformers import PreTrainedTokenizerFast
+    still = dict(lr=1e-9, warmup=1)
+    assert run(_args(tiny_data, tmp_path / "plain", steps=1, **still)) == 0
+    assert run(_args(tiny_data, tmp_path / "waves", steps=1, number_embed=1.0, **still)) == 0
+    assert "number tokens given their value's waves" in capsys.readouterr().out
+    model = TwinPolicy.load(tmp_path / "waves" / "export")
+    tok = PreTrainedTokenizerFast.from_pretrained(tmp_path / "waves" / "export")
+    values, vocab = number_token_values(tok), {i: t for t, i in tok.get_vocab().items()}
+    assert values and all(vocab[i].lstrip("\u0120") == str(v) for i, v in values.items())
+    assert not any(vocab[i].startswith("<act_") for i in values)
+    plain = TwinPolicy.load(tmp_path / "plain" / "export").llm.get_input_embeddings().weight
+    waves = model.llm.get_input_embeddings().weight
+    moved = (waves - plain).abs().amax(dim=1) > 1e-4
+    assert set(torch.nonzero(moved).flatten().tolist()) == set(values)
+    slowest = model.cfg.hidden // 4 - 1  # the sine of value * pi / 512
+    by_value = sorted(values, key=values.get)
+    rise = (waves - plain)[by_value, slowest]
+    assert bool((rise[1:] >= rise[:-1] - 1e-6).all()) and rise[-1] > rise[0]
+    _refused(capsys, _args(tiny_data, tmp_path / "neg", steps=1, number_embed=-1.0),
+             "number_embed = -1.0")
+
+
 def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     from agent.training.data import patch_labels, visible_boxes
     trace = ecot.format_trace([(ecot.TASK, "put the red cube in the bowl"),

@@ -54,3 +54,15 @@ def tag_token_ids(tokenizer) -> dict[str, tuple[int, ...]]:
         else:  # a Llama-style tokenizer: the tag is several sentencepiece tokens
             out[tag] = tuple(tokenizer.encode(" " + tag, add_special_tokens=False))
     return out
+
+
+def number_token_values(tokenizer, limit: int = 256) -> dict[int, int]:
+    """{id: value} of the tokens that are a whole number below `limit` (pixel coordinates),
+    with or without the byte-level space: "156" and "Ġ156" are both 156. A number the BPE
+    split ("Ġ4" "5") gives its pieces their own values."""
+    out = {}
+    for token, tid in tokenizer.get_vocab().items():
+        digits = token[1:] if token.startswith("\u0120") else token
+        if digits.isascii() and digits.isdigit() and len(digits) <= 3 and int(digits) < limit:
+            out[tid] = int(digits)
+    return out

@@ -73,6 +73,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a learned embedding of each image token's grid place to the "
                         "decoder's image inputs (where each patch is; the rotary positions do "
                         "not carry it)")
+    p.add_argument("--number-embed", type=float, default=TrainConfig.number_embed,
+                   metavar="SCALE",
+                   help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "
+                        "and cosines of its value, SCALE times the rows' mean norm, so a "
+                        "pixel's order is linear in its embedding (0: off)")
     p.add_argument("--vision-only", action="store_true",
                    help="train the vision tower alone on the auxiliary heads (needs a --box-, "
                         "--point- or --state-weight > 0); no decoder pass, so a larger "
@@ -182,7 +187,9 @@ def run(args) -> int:
           f"{'bf16' if cfg.bf16 else 'fp32'}, loaded in {time.monotonic() - t_load:.0f} s; "
           + (f"resumed at step {trainer.step}" if resumed else
              f"initialised from {cfg.init_from} ({', '.join(trainer.init_parts)})"
-             if trainer.init_parts else "from scratch"), flush=True)
+             if trainer.init_parts else "from scratch")
+          + (f"; {trainer.number_tokens} number tokens given their value's waves"
+             if trainer.number_tokens and not resumed else ""), flush=True)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     import torch

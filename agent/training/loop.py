@@ -76,6 +76,10 @@ class TrainConfig:
                                  # projector (TwinConfig.image_pos; session 11)
     freeze_vision: bool = False  # keep the vision tower as it starts (--init-from a vision-only
                                  # run): the decoder, projector and proprio embedding train
+    number_embed: float = 0.0    # add to each number token's embedding row (tied: its output
+                                 # row too) the sines and cosines of its value, this many times
+                                 # the rows' mean norm (0: off; session 14): "156 > 128" becomes
+                                 # linear in the embeddings the side words are read from
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -188,8 +192,13 @@ class Trainer:
         if any_aux:
             self._init_aux(train)
         self.init_parts: list[str] = []
+        self.number_tokens = 0  # number tokens given their value's waves (number_embed)
         if cfg.init_from:
             self._init_from(cfg.init_from)
+        if not cfg.number_embed >= 0:
+            raise ValueError(f"number_embed = {cfg.number_embed}: a scale is >= 0 (0: off)")
+        if cfg.number_embed > 0:
+            self._add_number_waves(cfg.number_embed)
         if cfg.freeze_vision:
             if "vision" not in self.init_parts:  # a fresh tower held fixed: random features
                 raise ValueError(
@@ -268,6 +277,25 @@ class Trainer:
         if self.model.image_pos is not None and src.image_pos is not None:
             self.model.image_pos.data.copy_(src.image_pos.data)
             self.init_parts.append("image_pos")
+
+    def _add_number_waves(self, scale: float) -> None:
+        """Adds to each number token's embedding row (`number_token_values`: "156" and "Ġ156")
+        the sines and cosines of its value (`value_waves` over 0..255, half the width),
+        `scale` times the mean norm of those rows. On --resume the saved weights replace it."""
+        import torch
+        from agent.reasoner.models.twin import value_waves
+        from agent.reasoner.tokenizer import number_token_values
+        values = number_token_values(self.tok)
+        if not values:
+            raise ValueError("number_embed: the tokenizer has no number tokens; set it to 0")
+        ids = torch.tensor(list(values))
+        n_freq = self.model_cfg.hidden // 4
+        waves = value_waves(torch.tensor(list(values.values())), n_freq, 256) / math.sqrt(n_freq)
+        emb = self.model.llm.get_input_embeddings().weight
+        with torch.no_grad():
+            norm = emb[ids].norm(dim=1).mean()
+            emb[ids, :waves.shape[1]] += scale * norm * waves.to(emb.dtype)
+        self.number_tokens = len(values)
 
     @property
     def n_params(self) -> int:

@@ -264,18 +264,22 @@ class TwinPolicy(nn.Module):
         return model.to(dtype).eval()
 
 
+def value_waves(values: torch.Tensor, n_freq: int, span: int) -> torch.Tensor:
+    """[n] integers in [0, span) -> [n, 2 * n_freq]: sines and cosines of `value * pi * f` at
+    geometric frequencies f from 1 down to 1 / (2 * span), so the slowest sine rises steadily
+    over the span (an order a linear map reads) and the fast ones tell neighbours apart."""
+    freq = torch.pow(torch.tensor(span * 2.0), -torch.arange(n_freq) / max(1, n_freq - 1))
+    a = values.reshape(-1, 1).float() * freq * math.pi
+    return torch.cat([a.sin(), a.cos()], dim=1)
+
+
 def grid_embedding(cfg: TwinConfig, scale: float = 0.5) -> torch.Tensor:
     """[1, patches, hidden]: the image grid's row and column as sines and cosines at
     geometric frequencies (half the width each), times `scale`: where `image_pos` starts."""
     side = cfg.image_size_px // cfg.patch_px
     quarter = cfg.hidden // 4
-    freq = torch.pow(torch.tensor(side * 2.0), -torch.arange(quarter) / max(1, quarter - 1))
     rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
-
-    def waves(v):
-        a = v.reshape(-1, 1).float() * freq * math.pi
-        return torch.cat([a.sin(), a.cos()], dim=1)
-    emb = torch.cat([waves(rows), waves(cols)], dim=1)
+    emb = torch.cat([value_waves(rows, quarter, side), value_waves(cols, quarter, side)], dim=1)
     emb = torch.nn.functional.pad(emb, (0, cfg.hidden - emb.shape[1]))
     return (emb * scale)[None]
 
