@@ -123,8 +123,7 @@ def move_vector(labels: np.ndarray, t: int) -> np.ndarray:
 
 def _relation(delta) -> str:
     words = []
-    for axis, (neg, pos) in enumerate((("behind", "in front of"), ("to the right of", "to the left of"),
-                                       ("below", "above"))):
+    for axis, (neg, pos) in enumerate(ecot.RELATION_PAIRS):
         if abs(delta[axis]) > RELATION_M:
             words.append(pos if delta[axis] > 0 else neg)
     if not words:

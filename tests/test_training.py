@@ -382,6 +382,8 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
     assert forced["boxes_scored"] == 3 and forced["box_px"] == 0.0
     assert forced["small_found"] == 1.0 and forced["large_found"] == 1.0  # the given boxes
     assert set(forced["same_way"]) == {"x", "y", "z"}
+    assert set(forced["side_acc"]) == {"x", "y", "z"}  # MOVE REASONING given: its sides
+    assert all(v in (None, 1.0) for v in forced["side_acc"].values())
     with pytest.raises(ValueError, match="not a reasoning tag"):
         free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)
 

@@ -162,6 +162,28 @@ def test_planned_path_labels_follow_the_experts_labels_not_the_executed_path():
         assert np.abs(points - np.round(cam.project(np.array(expect)))).max() <= 1, planned
 
 
+def test_move_reasoning_sides_read_back_as_the_target_lies_from_the_gripper():
+    """`ecot.relation_words` reads the labeler's MOVE REASONING back: per axis, the side the
+    target lies on from the TCP (beyond RELATION_M), None where it is level."""
+    from sim_twin.annotate import RELATION_M, Labeler, StepRecord
+    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
+    from sim_twin.sim import TwinSim
+    from sim_twin.tasks import get_task
+    sim = TwinSim(build_model(500, W, H), get_task("twin-object/cube_bowl"), 3)
+    ep = sim.episode
+    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
+    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
+    cube = np.array(objects[ep.stages[0].object][:3])
+    offsets = [np.array(o) for o in ([0.1, 0.1, 0.1], [-0.1, -0.1, -0.1], [0.1, -0.1, 0.0],
+                                     [0.0, 0.0, -0.2], [-0.05, 0.08, 0.05])]
+    records = [StepRecord(cube - o, objects, np.zeros(7), "approach", 0) for o in offsets]
+    for off, text in zip(offsets, Labeler(ep, cam).label(records)):
+        words = ecot.relation_words(ecot.parse_trace(text).get(ecot.MOVE_REASONING))
+        for axis, (neg, pos) in enumerate(ecot.RELATION_PAIRS):
+            expect = None if abs(off[axis]) <= RELATION_M else pos if off[axis] > 0 else neg
+            assert words[axis] == expect, (off, text)
+
+
 def test_drifted_demonstrations_label_the_experts_path_not_the_pushed_one(tmp_path):
     """`--noise-kind drift`: the executed path is pushed off the labels' for several steps at a
     time; GRIPPER POSITION's next points are where the expert's labels lead from each step's

@@ -29,11 +29,25 @@ BRIDGE_ORDER: tuple[str, ...] = TAGS
 LIBERO_ORDER: tuple[str, ...] = (TASK, PLAN, SUBTASK_REASONING, SUBTASK, MOVE_REASONING, MOVE,
                                  GRIPPER, VISIBLE, ACTION)
 ORDERS: dict[str, tuple[str, ...]] = {"bridge": BRIDGE_ORDER, "libero": LIBERO_ORDER}
+# MOVE REASONING's sides of the target from the gripper, per base-frame axis x, y, z:
+# (the negative side's words, the positive side's).
+RELATION_PAIRS: tuple[tuple[str, str], ...] = (("behind", "in front of"),
+                                               ("to the right of", "to the left of"),
+                                               ("below", "above"))
 # Slow-changing steps (the paper's high-level reasoning); the rest are refreshed every step.
 HIGH_LEVEL: frozenset[str] = frozenset({TASK, PLAN, SUBTASK_REASONING, SUBTASK})
 
 # Longest tags first, so that "SUBTASK REASONING:" is not read as "SUBTASK:" or "TASK:".
 _TAG_RE = re.compile("|".join(re.escape(t) for t in sorted(TAGS, key=len, reverse=True)))
+
+
+def relation_words(text: str) -> tuple[str | None, ...]:
+    """Per axis of `RELATION_PAIRS`, the side a MOVE REASONING text names (None: neither)."""
+    out = []
+    for neg, pos in RELATION_PAIRS:
+        has_neg, has_pos = neg in text, pos in text
+        out.append(None if has_neg == has_pos else neg if has_neg else pos)
+    return tuple(out)
 
 
 def prompt_text(instruction: str) -> str:

@@ -66,12 +66,14 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
-    "same_way", "no_action", "n"}: greedy generation of the whole trace and action on
+    "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
     demonstration's objects (boxes under / from `SMALL_BOX_PX` wide: the cubes, the bar, the
     can against the bowl and the plate) for which the model lists one of that name whose centre
     is within `FOUND_PX` of it (box_px only scores lists whose names all match). `same_way`:
-    per axis, the share of the labels' moves the action follows (`same_way()`). `force_upto`
+    per axis, the share of the labels' moves the action follows (`same_way()`). `side_acc`: per
+    axis, of the steps whose MOVE REASONING names the target's side from the gripper
+    (`ecot.relation_words`), the share where the model's names the same side. `force_upto`
     (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
     lets the model write the rest: which reasoning step the action's error comes from."""
     import torch
@@ -94,6 +96,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     err, grip, subtask, box, missing = [], [], [], [], 0
     moves: list[tuple[np.ndarray, np.ndarray]] = []  # (predicted, labelled) translation, m
     found: dict[str, list[bool]] = {"small": [], "large": []}
+    sides: dict[str, list[bool]] = {axis: [] for axis in "xyz"}
     with torch.no_grad():
         for s in steps:
             prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
@@ -117,6 +120,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             k = out.index(action_id) if action_id in out else len(out)
             mine, truth = ecot.parse_trace(tok.decode(out[:k])), ecot.parse_trace(s.reasoning)
             subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
+            said, meant = (ecot.relation_words(t.get(ecot.MOVE_REASONING)) for t in (mine, truth))
+            for axis, side, side_meant in zip("xyz", said, meant):
+                if side_meant is not None:
+                    sides[axis].append(side == side_meant)
             a, b = (sorted(ecot.parse_boxes(t.get(ecot.VISIBLE))) for t in (mine, truth))
             if a and len(a) == len(b) and [n for n, _ in a] == [n for n, _ in b]:
                 box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
@@ -134,6 +141,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     return {"abs_m": mean(err), "gripper_acc": mean(grip), "subtask_acc": mean(subtask),
             "box_px": mean(box), "boxes_scored": len(box), "small_found": mean(found["small"]),
             "large_found": mean(found["large"]), "same_way": same_way(moves),
+            "side_acc": {axis: mean(v) for axis, v in sides.items()},
             "no_action": missing, "n": len(steps)}
 
 
