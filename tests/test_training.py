@@ -235,6 +235,32 @@ def test_number_embed_gives_number_tokens_their_values_order(tiny_data, tmp_path
              "number_embed = -1.0")
 
 
+def test_side_weight_weighs_move_reasonings_side_words_only(tiny_data, capsys, tmp_path):
+    """--side-weight: the token that tells the sides apart ("Ġleft" against "Ġright") weighs
+    SIDE in MOVE REASONING only; the action keeps its weight, an ignored label none; a weight
+    <= 0 is refused."""
+    import torch
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import GROUP_INDEX, IGNORE, side_token_ids
+    from agent.training.loop import label_weights
+    tok = build_tokenizer()
+    ids = side_token_ids(tok)
+    assert len(set(ids)) == 6
+    left, right = (tok.encode(" " + w, add_special_tokens=False) for w in
+                   ("to the left of", "to the right of"))
+    assert set(left) ^ set(right) == {ids[2], ids[3]}
+    mr, sub, act = (GROUP_INDEX[t] for t in (ecot.MOVE_REASONING, ecot.SUBTASK, ecot.ACTION))
+    labels = torch.tensor([[ids[3], ids[3], 5, IGNORE, 1800]])
+    groups = torch.tensor([[mr, sub, mr, -1, act]])
+    w = label_weights(labels, groups, 2.0, ids, 4.0)
+    assert w.tolist() == [[4.0, 1.0, 1.0, 0.0, 2.0]]
+    assert label_weights(labels, groups, 2.0).tolist() == [[1.0, 1.0, 1.0, 0.0, 2.0]]
+    from agent.training.cli import run
+    assert run(_args(tiny_data, tmp_path / "sides", steps=2, side_weight=3.0)) == 0
+    _refused(capsys, _args(tiny_data, tmp_path / "zero", steps=1, side_weight=0.0),
+             "side_weight = 0.0")
+
+
 def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     from agent.training.data import patch_labels, visible_boxes
     trace = ecot.format_trace([(ecot.TASK, "put the red cube in the bowl"),

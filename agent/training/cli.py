@@ -73,6 +73,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a learned embedding of each image token's grid place to the "
                         "decoder's image inputs (where each patch is; the rotary positions do "
                         "not carry it)")
+    p.add_argument("--side-weight", type=float, default=TrainConfig.side_weight,
+                   help="training-loss weight of MOVE REASONING's side words (the token telling "
+                        "left from right, behind from in front, below from above; 1: as any "
+                        "trace token)")
     p.add_argument("--number-embed", type=float, default=TrainConfig.number_embed,
                    metavar="SCALE",
                    help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "

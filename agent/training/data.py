@@ -272,6 +272,20 @@ class Encoder:
         return ids, labels, groups
 
 
+def side_token_ids(tokenizer) -> tuple[int, ...]:
+    """The ids that decide MOVE REASONING's side of the target on each axis: of each pair of
+    `ecot.RELATION_PAIRS` (" behind" / " in front of", " to the right of" / " to the left of",
+    ...), the first token where the two phrases differ ("Ġright" against "Ġleft")."""
+    out = []
+    for neg, pos in ecot.RELATION_PAIRS:
+        a, b = (tokenizer.encode(" " + w, add_special_tokens=False) for w in (neg, pos))
+        k = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), None)
+        if k is None:
+            raise ValueError(f"the tokenizer cannot tell {neg!r} from {pos!r}")
+        out += [a[k], b[k]]
+    return tuple(out)
+
+
 def decode_image(blob: bytes) -> np.ndarray:
     from PIL import Image
     return np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), dtype=np.uint8)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.reasoner import ecot
+
 from . import data as D
 
 
@@ -76,6 +78,9 @@ class TrainConfig:
                                  # projector (TwinConfig.image_pos; session 11)
     freeze_vision: bool = False  # keep the vision tower as it starts (--init-from a vision-only
                                  # run): the decoder, projector and proprio embedding train
+    side_weight: float = 1.0     # training-loss weight of MOVE REASONING's side words (the
+                                 # token that tells "left" from "right", data.side_token_ids;
+                                 # session 14); the validation loss keeps 1
     number_embed: float = 0.0    # add to each number token's embedding row (tied: its output
                                  # row too) the sines and cosines of its value, this many times
                                  # the rows' mean norm (0: off; session 14): "156 > 128" becomes
@@ -116,7 +121,20 @@ def native_bf16() -> bool:
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
-def losses(model, batch, action_weight: float, bf16: bool):
+def label_weights(labels, groups, action_weight: float, side_ids=(), side_weight: float = 1.0):
+    """Each label's loss weight: 0 where ignored, `action_weight` on the ACTION group's,
+    `side_weight` on a side word (`side_ids`) of MOVE REASONING's, 1 elsewhere."""
+    import torch
+    w = (labels != D.IGNORE).float()
+    w = w * torch.where(groups == D.GROUP_INDEX[ecot.ACTION], action_weight, 1.0)
+    if side_ids and side_weight != 1.0:
+        side = torch.isin(labels, torch.tensor(side_ids)) & (
+            groups == D.GROUP_INDEX[ecot.MOVE_REASONING])
+        w = w * torch.where(side, side_weight, 1.0)
+    return w
+
+
+def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_weight: float = 1.0):
     """(weighted mean loss, per-group CE sums, per-group counts, tokens run)."""
     import torch
     import torch.nn.functional as F
@@ -129,7 +147,7 @@ def losses(model, batch, action_weight: float, bf16: bool):
     ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1),
                          ignore_index=D.IGNORE, reduction="none").view_as(labels)
     valid = labels != D.IGNORE
-    w = valid.float() * torch.where(groups == D.GROUP_INDEX["ACTION:"], action_weight, 1.0)
+    w = label_weights(labels, groups, action_weight, side_ids, side_weight)
     loss = (ce * w).sum() / w.sum().clamp_min(1.0)
     g = groups.clamp_min(0)
     sums = torch.zeros(len(D.GROUPS)).scatter_add_(0, g[valid], ce[valid].detach())
@@ -195,6 +213,10 @@ class Trainer:
         self.number_tokens = 0  # number tokens given their value's waves (number_embed)
         if cfg.init_from:
             self._init_from(cfg.init_from)
+        if not cfg.side_weight > 0:
+            raise ValueError(f"side_weight = {cfg.side_weight}: a loss weight is > 0 (1: as "
+                             "every other trace token)")
+        self.side_ids = D.side_token_ids(tokenizer) if cfg.side_weight != 1.0 else ()
         if not cfg.number_embed >= 0:
             raise ValueError(f"number_embed = {cfg.number_embed}: a scale is >= 0 (0: off)")
         if cfg.number_embed > 0:
@@ -370,7 +392,8 @@ class Trainer:
             total = loss
         else:
             loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight,
-                                                self.cfg.bf16)
+                                                self.cfg.bf16, self.side_ids,
+                                                self.cfg.side_weight)
             total = loss
             if self.aux is not None:
                 extra, self.last_aux = self.aux_losses(batch)
