@@ -307,12 +307,13 @@ class Trainer:
         import torch
         from agent.reasoner.models.twin import value_waves
         from agent.reasoner.tokenizer import number_token_values
-        values = number_token_values(self.tok)
+        values = number_token_values(self.tok, D.BOX_IMAGE_PX)  # the boxes' pixel frame
         if not values:
             raise ValueError("number_embed: the tokenizer has no number tokens; set it to 0")
         ids = torch.tensor(list(values))
         n_freq = self.model_cfg.hidden // 4
-        waves = value_waves(torch.tensor(list(values.values())), n_freq, 256) / math.sqrt(n_freq)
+        waves = value_waves(torch.tensor(list(values.values())), n_freq, D.BOX_IMAGE_PX)
+        waves = waves / math.sqrt(n_freq)
         emb = self.model.llm.get_input_embeddings().weight
         with torch.no_grad():
             norm = emb[ids].norm(dim=1).mean()
