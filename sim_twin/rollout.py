@@ -13,7 +13,12 @@ each, up to 12 cm in all) in every moving phase, the descent and the carry inclu
 expert's phase read from the state (`Expert.sync`) as in a relabelled policy rollout. It puts
 the arm where a learned policy's own errors take it (low beside the object, the load off its
 line) with the expert's corrections as the labels, at the recorder's cost rather than a policy
-rollout's."""
+rollout's.
+
+Start pushes (`StartParams`, session 15): every approach starts from the same ready pose, so a
+policy's first, wrong-sided moves take it where no demonstration went. A start-pushed episode
+begins with one drift from the first step (a steady 1-2 cm a step, mostly sideways, for 3-8
+steps), and the expert's labels bring it back: the approach then starts from many places."""
 
 from __future__ import annotations
 
@@ -51,6 +56,8 @@ class NoiseParams:
     phases: tuple[str, ...] = ("approach", "carry", "retreat")
     seed_offset: int = 7919  # the burst generator's seed is the episode's seed + this
     sync: bool = False  # the bursts stay in free space: the expert's own machine keeps up
+    at_start: bool = False  # a burst begins at the first step, whatever `start_probability`
+    vertical_scale: float = 1.0  # the push direction's z, scaled (before it is normalised)
 
 
 @dataclass(frozen=True)
@@ -61,9 +68,23 @@ class DriftParams:
     phases: tuple[str, ...] = ("approach", "descend", "lift", "carry", "lower", "retreat")
     seed_offset: int = 104729
     sync: bool = True  # a drift in the descent or the carry can outrun the phase machine
+    at_start: bool = False
+    vertical_scale: float = 1.0
 
 
-NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams}
+@dataclass(frozen=True)
+class StartParams(DriftParams):
+    """One push off the ready pose at the first step, then the expert's recovery."""
+    start_probability: float = 0.0  # no drifts after the first
+    burst_steps: tuple[int, int] = (3, 8)
+    magnitude_m: tuple[float, float] = (0.01, 0.02)
+    phases: tuple[str, ...] = ("approach",)
+    seed_offset: int = 130363
+    at_start: bool = True
+    vertical_scale: float = 0.3  # mostly sideways: the side of the target is what it teaches
+
+
+NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams, "start": StartParams}
 
 
 class Perturber:
@@ -71,13 +92,16 @@ class Perturber:
 
     def __init__(self, params: NoiseParams | DriftParams, seed: int):
         self.params, self.rng = params, np.random.default_rng(seed + params.seed_offset)
-        self.left, self.offset = 0, np.zeros(3)
+        self.left, self.offset, self.first = 0, np.zeros(3), True
 
     def __call__(self, phase: str, action: np.ndarray) -> np.ndarray:
         p = self.params
-        if self.left == 0 and phase in p.phases and self.rng.random() < p.start_probability:
+        forced = self.first and p.at_start
+        self.first = False
+        if (self.left == 0 and phase in p.phases
+                and (forced or self.rng.random() < p.start_probability)):
             self.left = int(self.rng.integers(p.burst_steps[0], p.burst_steps[1] + 1))
-            d = self.rng.normal(size=3)
+            d = self.rng.normal(size=3) * (1.0, 1.0, p.vertical_scale)
             size = (self.rng.uniform(*p.magnitude_m) if isinstance(p.magnitude_m, tuple)
                     else p.magnitude_m)
             self.offset = d / max(np.linalg.norm(d), 1e-9) * size

@@ -6,7 +6,8 @@ import pytest
 
 from sim_twin.expert import Expert
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
-from sim_twin.rollout import NOISE_KINDS, DriftParams, NoiseParams, Perturber, run_episode
+from sim_twin.rollout import (NOISE_KINDS, DriftParams, NoiseParams, Perturber, StartParams,
+                              run_episode)
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
 from sim_twin.sim import TwinSim
@@ -158,6 +159,34 @@ def test_expert_recovers_from_drift(fast_model, name, seed):
                          noise=DriftParams(start_probability=0.2))
     assert result.success, result
     assert result.perturbed_steps >= 10
+
+
+def test_a_start_push_begins_at_the_first_step_mostly_sideways_and_only_once():
+    label = np.r_[0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    sizes, rises = [], []
+    for seed in range(20):
+        p = Perturber(StartParams(), seed=seed)
+        offsets = [p("approach", label) - label for _ in range(40)]
+        pushed = [o for o in offsets if o.any()]
+        assert offsets[0].any() and 3 <= len(pushed) <= 8  # from the first step, one push
+        assert all(np.array_equal(o, offsets[0]) for o in pushed)
+        assert not any(o.any() for o in offsets[len(pushed):])  # then the expert alone
+        sizes.append(np.linalg.norm(offsets[0][:3]))
+        rises.append(abs(offsets[0][2]) / sizes[-1])
+    assert 0.01 <= min(sizes) and max(sizes) <= 0.02
+    assert np.mean(rises) < 0.35  # mostly sideways (vertical_scale 0.3)
+    late = Perturber(StartParams(), seed=0)
+    assert np.array_equal(late("grasp", label), label)  # not in the approach: no push at all
+    assert not any((late("approach", label) - label).any() for _ in range(20))
+    drift = Perturber(DriftParams(start_probability=0.0), seed=0)  # the others: only if drawn
+    assert np.array_equal(drift("approach", label), label)
+
+
+def test_expert_recovers_from_a_start_push(fast_model):
+    sim = TwinSim(fast_model, TASKS["twin-spatial/left_cube_bowl"], 7)
+    result = run_episode(sim, Expert(), max_sim_s=40.0, noise=StartParams())
+    assert result.success, result
+    assert 3 <= result.perturbed_steps <= 8
 
 
 def test_the_cli_offers_every_noise_kind():
