@@ -412,6 +412,11 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
     assert all(v in (None, 1.0) for v in forced["side_acc"].values())
     with pytest.raises(ValueError, match="not a reasoning tag"):
         free_running_error(ckpt, str(tiny_data), [0], max_steps=1, force_upto=ecot.ACTION)
+    first = free_running_error(ckpt, str(tiny_data), [0, 1], max_steps=48, max_new_tokens=4,
+                               force_upto=ecot.MOVE, first_steps=2)
+    assert first["n"] == 4  # 2 episodes' first 2 steps, however many steps they have
+    with pytest.raises(ValueError, match="first_steps"):
+        free_running_error(ckpt, str(tiny_data), [0], first_steps=-1)
 
 
 def test_same_way_scores_only_the_axes_a_label_moves_along():

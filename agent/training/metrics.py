@@ -64,7 +64,8 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 
 
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
-                       max_new_tokens: int = 400, force_upto: str | None = None) -> dict:
+                       max_new_tokens: int = 400, force_upto: str | None = None,
+                       first_steps: int = 0) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -75,7 +76,9 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     axis, of the steps whose MOVE REASONING names the target's side from the gripper
     (`ecot.relation_words`), the share where the model's names the same side. `force_upto`
     (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
-    lets the model write the rest: which reasoning step the action's error comes from."""
+    lets the model write the rest: which reasoning step the action's error comes from.
+    `first_steps` > 0 scores only each episode's first that many steps (then `max_steps` of
+    those): the ready pose's neighbourhood, where a closed loop's first moves are decided."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -91,7 +94,9 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")
     episodes, _ = D.load_steps(data_dir, indices=indices)
-    steps = [s for ep in episodes for s in ep]
+    if first_steps < 0:
+        raise ValueError(f"first_steps: {first_steps} < 0 (0 scores every step)")
+    steps = [s for ep in episodes for s in (ep[:first_steps] if first_steps else ep)]
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
     err, grip, subtask, box, missing = [], [], [], [], 0
     moves: list[tuple[np.ndarray, np.ndarray]] = []  # (predicted, labelled) translation, m
@@ -190,12 +195,18 @@ def main(argv=None) -> int:
     p.add_argument("--force-upto", default=None, metavar="TAG",
                    help="with --free: the demonstration's trace up to and including TAG "
                         "(e.g. 'VISIBLE OBJECTS:'), the model writes the rest")
+    p.add_argument("--first-steps", type=int, default=0, metavar="N",
+                   help="with --free: score only each episode's first N steps (near the ready "
+                        "pose, a closed loop's first moves)")
     args = p.parse_args(argv)
+    if args.first_steps < 0:
+        p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
     idx = episode_indices(args.data, args.episodes)
     if args.free:
         print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48,
-                                            force_upto=args.force_upto)))
+                                            force_upto=args.force_upto,
+                                            first_steps=args.first_steps)))
     else:
         print(json.dumps(action_error(args.checkpoint, args.data, idx, args.max_steps or 256)))
     return 0
