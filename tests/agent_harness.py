@@ -101,7 +101,11 @@ class ArmWatcher:
 
 class TwinWatcher:
     """The twin's privileged state on the bus (20 Hz, published through a stop's settle too):
-    TCP position by monotonic time, for speeds the arm's own state cannot show."""
+    TCP position by monotonic time, for speeds the arm's own state cannot show. A speed is the
+    TCP's move over the *simulated* time between two states (the twin's physics clock: a twin
+    catching up after the CPU was busy steps many physics steps in a short wall time, which
+    over monotonic time would read as a fast move), stamped with the later state's monotonic
+    time for the test's windows."""
 
     def __init__(self, config_path: Path):
         from agent.bus.keys import Keys
@@ -112,18 +116,19 @@ class TwinWatcher:
         self.session = open_session(cfg.bus)
         self.bus = Bus(self.session)
         self._lock = threading.Lock()
-        self.samples: list[tuple[float, np.ndarray]] = []
+        self.samples: list[tuple[float, float, np.ndarray]] = []  # (t_mono_s, t_sim_s, xyz m)
         self.bus.subscribe(Keys(cfg.robot).twin_state, TwinState, self._on_state)
 
     def _on_state(self, msg, key) -> None:
         with self._lock:
-            self.samples.append((msg.t_mono_ns * 1e-9, np.array(msg.ee_pose[:3])))
+            self.samples.append((msg.t_mono_ns * 1e-9, msg.t_sim_s, np.array(msg.ee_pose[:3])))
 
     def speed_series(self, since_s: float = 0.0) -> list[tuple[float, float]]:
+        """(t_mono_s, speed m/s over simulated time) over successive states."""
         with self._lock:
             pts = [s for s in self.samples if s[0] >= since_s]
-        return [(t1, float(np.linalg.norm(p1 - p0) / (t1 - t0)))
-                for (t0, p0), (t1, p1) in zip(pts, pts[1:]) if t1 > t0]
+        return [(m1, float(np.linalg.norm(p1 - p0) / (t1 - t0)))
+                for (_, t0, p0), (m1, t1, p1) in zip(pts, pts[1:]) if t1 > t0]
 
     def close(self) -> None:
         self.bus.close()
