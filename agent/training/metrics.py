@@ -85,6 +85,8 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.actions import ActionTokenizer, load_stats
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
+    if first_steps < 0:
+        raise ValueError(f"first_steps: {first_steps} < 0 (0 scores every step)")
     model = TwinPolicy.load(ckpt_dir).eval()
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
     acts, stats = ActionTokenizer(len(tok)), load_stats(f"{ckpt_dir}/dataset_statistics.json")
@@ -94,8 +96,6 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")
     episodes, _ = D.load_steps(data_dir, indices=indices)
-    if first_steps < 0:
-        raise ValueError(f"first_steps: {first_steps} < 0 (0 scores every step)")
     steps = [s for ep in episodes for s in (ep[:first_steps] if first_steps else ep)]
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
     err, grip, subtask, box, missing = [], [], [], [], 0
