@@ -7,6 +7,8 @@ which the label moves more than `MIN_MOVE_M` that the executed move has the labe
 `corr`, the correlation of the two; for the gripper, the share of steps on the label's side of
 0.5. Each figure is given over all steps and over step windows (the first steps, from the ready
 pose every demonstration starts in, against the later ones, where the policy's own states are).
+The steps handed to the expert (the episode's `expert_steps` in meta/episodes.jsonl) are not
+scored: its own action agrees with its label by construction.
 
 `python -m sim_twin.agreement DIR [DIR ...] [--windows 0:10,10:30,30:]`"""
 
@@ -25,26 +27,37 @@ WINDOWS = ((0, 10), (10, 30), (30, None))
 
 
 def agreement(executed: list[np.ndarray], labels: list[np.ndarray],
-              windows=WINDOWS, min_move_m: float = MIN_MOVE_M) -> dict:
-    """`executed`, `labels`: per rollout, (T, 7) arrays (dx, dy, dz in m, ..., gripper 0..1).
+              expert_steps: list[list[int]] | None = None, windows=WINDOWS,
+              min_move_m: float = MIN_MOVE_M) -> dict:
+    """`executed`, `labels`: per rollout, (T, 7) arrays (dx, dy, dz in m, ..., gripper 0..1);
+    `expert_steps`: per rollout, the step indices the expert acted on, left out (None: none).
     -> {"all": {...}, "steps a-b": {...}}, each {"x": {"same_way", "corr", "n"}, ..., "gripper":
-    share, "steps": n}; a figure without steps to score is None."""
+    share, "steps": n (the policy's)}; a figure without steps to score is None."""
     if len(executed) != len(labels):
         raise ValueError(f"{len(executed)} executed sequences against {len(labels)} label ones")
-    for e, lab in zip(executed, labels):
+    expert_steps = [[] for _ in executed] if expert_steps is None else expert_steps
+    if len(expert_steps) != len(executed):
+        raise ValueError(f"{len(expert_steps)} expert-step lists against {len(executed)} rollouts")
+    policy = []
+    for e, lab, ex in zip(executed, labels, expert_steps):
         if np.shape(e) != np.shape(lab) or np.ndim(e) != 2 or np.shape(e)[1] < 7:
             raise ValueError(f"executed {np.shape(e)} and labels {np.shape(lab)}: each rollout "
                              f"needs two (T, 7) arrays of the same length")
-    out = {"all": _score(executed, labels, 0, None, min_move_m)}
+        mask = np.ones(len(e), bool)
+        if len(ex) and not all(0 <= int(k) < len(e) for k in ex):
+            raise ValueError(f"expert steps {min(ex)}..{max(ex)} outside a {len(e)}-step rollout")
+        mask[np.asarray(ex, int)] = False
+        policy.append(mask)
+    out = {"all": _score(executed, labels, policy, 0, None, min_move_m)}
     for lo, hi in windows:
-        out[f"steps {lo}-{'' if hi is None else hi - 1}"] = _score(executed, labels, lo, hi,
-                                                                   min_move_m)
+        out[f"steps {lo}-{'' if hi is None else hi - 1}"] = _score(executed, labels, policy, lo,
+                                                                   hi, min_move_m)
     return out
 
 
-def _score(executed, labels, lo, hi, min_move_m) -> dict:
-    e = [np.asarray(x, float)[lo:hi] for x in executed]
-    lab = [np.asarray(x, float)[lo:hi] for x in labels]
+def _score(executed, labels, policy, lo, hi, min_move_m) -> dict:
+    e = [np.asarray(x, float)[lo:hi][m[lo:hi]] for x, m in zip(executed, policy)]
+    lab = [np.asarray(x, float)[lo:hi][m[lo:hi]] for x, m in zip(labels, policy)]
     e, lab = (np.concatenate(v) if v else np.zeros((0, 7)) for v in (e, lab))
     res: dict = {"steps": int(len(e))}
     for k, axis in enumerate(AXES):
@@ -60,9 +73,10 @@ def _score(executed, labels, lo, hi, min_move_m) -> dict:
     return res
 
 
-def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Every episode's (action.executed, action) of a recorded dataset."""
-    from .dataset import episode_paths, read_table
+def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray], list[list[int]]]:
+    """Every episode's (action.executed, action, expert_steps) of a recorded dataset (a
+    recording from before `expert_steps` was written: none)."""
+    from .dataset import episode_paths, load_episode_meta, read_table
     executed, labels = [], []
     for path in episode_paths(root):
         t = read_table(path, ["action.executed", "action"])
@@ -70,7 +84,7 @@ def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]
         labels.append(np.asarray(t["action"], float))
     if not executed:
         raise ValueError(f"{root}: no recorded episodes (data/chunk-*/episode_*.parquet)")
-    return executed, labels
+    return executed, labels, [m.get("expert_steps", []) for m in load_episode_meta(root)]
 
 
 def parse_windows(spec: str) -> tuple[tuple[int, int | None], ...]:

@@ -268,6 +268,19 @@ def load_episode(root: str | Path, index: int, images: bool = True) -> dict:
     return out
 
 
+def load_episode_meta(root: str | Path) -> list[dict]:
+    """The complete episodes' lines of meta/episodes.jsonl, in index order (one per file of
+    `episode_paths`)."""
+    lines = {e["episode_index"]: e for e in _read_lines(Path(root) / "meta" / "episodes.jsonl")}
+    out = []
+    for path in episode_paths(root):
+        index = int(path.stem.rsplit("_", 1)[1])
+        if index not in lines:
+            raise ValueError(f"{path}: no line for episode {index} in meta/episodes.jsonl")
+        out.append(lines[index])
+    return out
+
+
 def load_reasoning(root: str | Path) -> list[list[str]]:
     """Every complete episode's reasoning strings (no images decoded)."""
     return [read_table(p, ["reasoning"])["reasoning"] for p in episode_paths(root)]

@@ -196,7 +196,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
-                   "policy_steps": actor.policy_steps, "success": result.success}
+                   "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
+                   "success": result.success}
                   if actor is not None else {})})
 
 
@@ -231,7 +232,8 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
     bar = _progress(len(jobs), writer.next_index, progress)
     started, frames, skipped, cpu_s, solved = time.perf_counter(), 0, [], 0.0, []
     reached: list[set] = []  # each rollout's expert phases
-    moves: tuple[list, list] = ([], [])  # each rollout's executed actions and expert labels
+    # each rollout's executed actions, expert labels and the steps the expert acted on
+    moves: tuple[list, list, list] = ([], [], [])
     args = (width, height, jpeg_quality, physics_hz, policy)
     if workers > 1 and len(todo) > 1:
         ctx = mp.get_context("spawn")
@@ -255,6 +257,7 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             if policy is not None:
                 moves[0].append(ep.action_executed)
                 moves[1].append(ep.action)
+                moves[2].append(ep.extra["expert_steps"])
             bar.update(1)
     finally:
         bar.close()
@@ -282,7 +285,8 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
             **({"policy_success_rate": round(sum(solved) / max(1, len(solved)), 4),
                 "policy_phases_reached": {
                     p: round(sum(p in r for r in reached) / max(1, len(reached)), 4) for p in PHASES},
-                # and whether its moves go the expert's way on the states it reached.
+                # and whether its moves go the expert's way on the states it reached (the
+                # policy's own steps: those handed to the expert are not scored).
                 "policy_agreement": agreement(*moves)}
                if policy is not None else {})}
 

@@ -62,11 +62,13 @@ class PolicyActor:
         self.oracle = oracle
         self.rng = np.random.default_rng(seed + 15485863)
         self.policy_steps = 0
+        self.expert_steps: list[int] = []  # the steps handed to the expert (--expert-prob)
         reasoner.reset()
 
     def __call__(self, step: int, state, label) -> np.ndarray:
         image = self.frame(step)  # rendered whoever acts: the recorder writes every frame
         if self.rng.random() < self.spec.expert_prob:
+            self.expert_steps.append(step)
             return label
         if self.spec.force_upto:
             delta = decide_forced(self.reasoner, image, self.instruction, step,

@@ -40,6 +40,27 @@ def test_windows_split_the_steps_and_small_label_moves_are_not_scored():
     assert res["steps 0-9"]["x"]["same_way"] == 1.0
 
 
+def test_the_steps_handed_to_the_expert_are_not_scored():
+    """With --expert-prob, the expert's own steps agree by construction; left out, the figure is
+    the policy's alone."""
+    rng = np.random.default_rng(3)
+    labels = [_rollout(20, rng)]
+    labels[0][:, :3] = np.sign(labels[0][:, :3]) * 0.01  # every step a move to agree with
+    executed = [labels[0].copy()]
+    executed[0][::2, :3] *= -1                       # the policy: the wrong way on even steps
+    executed[0][::2, 6] = 1 - executed[0][::2, 6]
+    odd = list(range(1, 20, 2))                      # the expert acted on the odd ones
+    mixed = agreement(executed, labels)
+    alone = agreement(executed, labels, [odd])
+    assert mixed["all"]["steps"] == 20 and mixed["all"]["x"]["same_way"] == 0.5
+    assert alone["all"]["steps"] == 10 and alone["all"]["x"]["same_way"] == 0.0
+    assert alone["all"]["gripper"] == 0.0 and alone["steps 0-9"]["steps"] == 5
+    with pytest.raises(ValueError, match="outside a 20-step rollout"):
+        agreement(executed, labels, [[3, 20]])
+    with pytest.raises(ValueError, match="expert-step lists"):
+        agreement(executed, labels, [])
+
+
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="same length"):
         agreement([np.zeros((5, 7))], [np.zeros((4, 7))])
@@ -63,7 +84,7 @@ def test_the_command_scores_each_directory_over_the_default_windows(tmp_path, ca
     import sim_twin.agreement as A
     rng = np.random.default_rng(2)
     labels = [_rollout(35, rng)]
-    monkeypatch.setattr(A, "load_rollouts", lambda root: (labels, labels))
+    monkeypatch.setattr(A, "load_rollouts", lambda root: (labels, labels, [[]]))
     assert main([str(tmp_path)]) == 0
     report = json.loads(capsys.readouterr().out)[str(tmp_path)]
     assert list(report) == ["all", "steps 0-9", "steps 10-29", "steps 30-"]

@@ -235,9 +235,11 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     assert report["policy_phases_reached"]["approach"] == 1.0      # every episode starts there
     assert report["policy_phases_reached"]["done"] == 0.0
     from sim_twin.agreement import agreement, load_rollouts
-    assert report["policy_agreement"]["all"]["steps"] == 15
     assert report["policy_agreement"] == json.loads(json.dumps(agreement(*load_rollouts(out))))
     meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    # only the policy's own steps are scored; the expert's are named in the episode's line
+    assert report["policy_agreement"]["all"]["steps"] == meta["policy_steps"]
+    assert len(meta["expert_steps"]) == 15 - meta["policy_steps"]
     assert meta["policy_mode"] == "fast" and meta["success"] is False and not meta["noise"]
     assert meta["length"] == 15  # 3 simulated seconds at 5 Hz
     assert 0 < meta["policy_steps"] < 15 and meta["perturbed_steps"] == meta["policy_steps"]
@@ -245,6 +247,7 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     label, executed = np.array(t["action"]), np.array(t["action.executed"])
     differs = np.abs(label - executed).max(axis=1) > 1e-6
     assert differs.sum() <= meta["policy_steps"] and differs.any()
+    assert not differs[meta["expert_steps"]].any()  # the expert's steps ran its labels
     assert set(np.unique(label[:, 6])) <= {0.0, 1.0}
     for text in t["reasoning"]:
         assert list(ecot.parse_trace(text).tags) == LABEL_TAGS
