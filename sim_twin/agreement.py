@@ -10,6 +10,12 @@ pose every demonstration starts in, against the later ones, where the policy's o
 The steps handed to the expert (the episode's `expert_steps` in meta/episodes.jsonl) are not
 scored: its own action agrees with its label by construction.
 
+Where the rollout keeps the policy's own trace (`policy.reasoning`, since session 17), the
+report's `reasoning` part compares it with the label's trace on the policy's steps: the share
+whose SUBTASK and whose MOVE are the label's, and per axis, of the steps whose label's MOVE
+REASONING names the target's side from the gripper, the share where the policy's names the
+same side (the free-running check's `side_acc`, on the closed loop's own states).
+
 `python -m sim_twin.agreement DIR [DIR ...] [--windows 0:10,10:30,30:]`"""
 
 from __future__ import annotations
@@ -87,6 +93,48 @@ def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray],
     return executed, labels, [m.get("expert_steps", []) for m in load_episode_meta(root)]
 
 
+def reasoning_agreement(own: list[list[str]], labels: list[list[str]]) -> dict:
+    """`own`, `labels`: per rollout, the policy's trace text per step ("" where it wrote none)
+    and the label's. -> {"steps": n, "subtask": share, "move": share, "side": {"x": share, ...}}
+    over the steps with a trace of the policy's; a share without steps to score is None."""
+    from agent.reasoner import ecot
+    if len(own) != len(labels):
+        raise ValueError(f"{len(own)} policy trace sequences against {len(labels)} label ones")
+    subtask, move, sides = [], [], {axis: [] for axis in AXES}
+    for i, (mine_ep, truth_ep) in enumerate(zip(own, labels)):
+        if len(mine_ep) != len(truth_ep):
+            raise ValueError(f"rollout {i}: {len(mine_ep)} policy traces for {len(truth_ep)} steps")
+        for text, label in zip(mine_ep, truth_ep):
+            if not text:
+                continue
+            mine, truth = ecot.parse_trace(text), ecot.parse_trace(label)
+            subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
+            move.append(mine.get(ecot.MOVE).strip() == truth.get(ecot.MOVE).strip())
+            same = ecot.same_sides(mine.get(ecot.MOVE_REASONING), truth.get(ecot.MOVE_REASONING))
+            for axis, right in zip(AXES, same):
+                if right is not None:
+                    sides[axis].append(right)
+    share = lambda v: round(float(np.mean(v)), 3) if v else None
+    return {"steps": len(subtask), "subtask": share(subtask), "move": share(move),
+            "side": {axis: share(v) for axis, v in sides.items()}}
+
+
+def load_traces(root: str | Path) -> tuple[list[list[str]], list[list[str]]] | None:
+    """Every episode's (policy.reasoning, reasoning) texts; None for a recording without the
+    policy's traces (made before they were kept)."""
+    from .dataset import POLICY_REASONING_KEY, episode_paths, read_table
+    import pyarrow.parquet as pq
+    paths = episode_paths(root)
+    if not paths or POLICY_REASONING_KEY not in pq.read_schema(paths[0]).names:
+        return None
+    own, labels = [], []
+    for path in paths:
+        t = read_table(path, [POLICY_REASONING_KEY, "reasoning"])
+        own.append(t[POLICY_REASONING_KEY])
+        labels.append(t["reasoning"])
+    return own, labels
+
+
 def parse_windows(spec: str) -> tuple[tuple[int, int | None], ...]:
     """'0:10,30:' -> ((0, 10), (30, None)); ValueError names the bad part."""
     out = []
@@ -116,6 +164,9 @@ def main(argv=None) -> int:
         report = {}
         for d in args.dirs:
             report[d] = agreement(*load_rollouts(d), windows=windows)
+            traces = load_traces(d)
+            if traces is not None:
+                report[d]["reasoning"] = reasoning_agreement(*traces)
     except ValueError as e:
         p.error(str(e))
     print(json.dumps(report, indent=1))

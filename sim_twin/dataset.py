@@ -50,9 +50,14 @@ class EpisodeData:
     phase: list[str]
     image_stats: dict  # key -> {"mean", "std", "min", "max"} per channel, values in [0, 1]
     extra: dict
+    # a policy rollout's own trace per step ("" where the expert acted): POLICY_REASONING_KEY
+    policy_reasoning: list[str] | None = None
 
 
-def features(width: int, height: int) -> dict:
+POLICY_REASONING_KEY = "policy.reasoning"  # in the datasets of `record --policy` only
+
+
+def features(width: int, height: int, policy_reasoning: bool = False) -> dict:
     img = {"dtype": "image", "names": ["height", "width", "channel"]}
     return {
         IMAGE_KEY: dict(img, shape=[height, width, 3]),
@@ -66,6 +71,8 @@ def features(width: int, height: int) -> dict:
         **{k: {"dtype": t, "shape": [1], "names": None} for k, t in (
             ("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
             ("index", "int64"), ("task_index", "int64"), ("next.done", "bool"))},
+        **({POLICY_REASONING_KEY: {"dtype": "string", "shape": [1], "names": None}}
+           if policy_reasoning else {}),
     }
 
 
@@ -117,11 +124,14 @@ def openvla_stats(actions: np.ndarray, states: np.ndarray, n_episodes: int) -> d
 
 
 class DatasetWriter:
-    """Writes episodes in index order; `next_index` is where a restarted writer resumes."""
+    """Writes episodes in index order; `next_index` is where a restarted writer resumes.
+    `policy_reasoning`: every episode carries the policy's own traces (POLICY_REASONING_KEY)."""
 
     def __init__(self, root: str | Path, name: str, fps: float, width: int, height: int,
-                 tasks: list[str], robot_type: str = "franka_panda"):
+                 tasks: list[str], robot_type: str = "franka_panda",
+                 policy_reasoning: bool = False):
         self.root, self.name, self.fps = Path(root), name, fps
+        self.policy_reasoning = policy_reasoning
         self.width, self.height, self.robot_type = width, height, robot_type
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
         for tmp in self.root.rglob("*.tmp"):
@@ -170,6 +180,13 @@ class DatasetWriter:
         import pyarrow.parquet as pq
         index, n, start = self.next_index, len(ep.action), self.total_frames
         task_index = self.tasks.index(ep.instruction)
+        if (ep.policy_reasoning is not None) != self.policy_reasoning:
+            state = "missing" if self.policy_reasoning else "given"
+            raise ValueError(f"episode {index}: policy traces {state} for a writer with "
+                             f"policy_reasoning={self.policy_reasoning}")
+        if ep.policy_reasoning is not None and len(ep.policy_reasoning) != n:
+            raise ValueError(f"episode {index}: {len(ep.policy_reasoning)} policy traces for "
+                             f"{n} steps")
         vec = lambda a: pa.array(list(np.asarray(a, np.float32)), pa.list_(pa.float32(), 7))
         img = lambda blobs: pa.array([{"bytes": b, "path": None} for b in blobs],
                                      pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
@@ -186,6 +203,8 @@ class DatasetWriter:
             "index": pa.array(np.arange(start, start + n, dtype=np.int64)),
             "task_index": pa.array(np.full(n, task_index, np.int64)),
             "next.done": pa.array(np.arange(n) == n - 1),
+            **({POLICY_REASONING_KEY: pa.array(ep.policy_reasoning, pa.string())}
+               if ep.policy_reasoning is not None else {}),
         })
         path = self.episode_path(index)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -211,8 +230,8 @@ class DatasetWriter:
                 "total_tasks": len(self.tasks), "total_videos": 0,
                 "total_chunks": (n + CHUNK_SIZE - 1) // CHUNK_SIZE, "chunks_size": CHUNK_SIZE,
                 "fps": self.fps, "splits": {"train": f"0:{n}"}, "data_path": DATA_PATH,
-                "video_path": None, "features": features(self.width, self.height),
-                "dataset_name": self.name}
+                "video_path": None, "dataset_name": self.name,
+                "features": features(self.width, self.height, self.policy_reasoning)}
         _atomic_write(self._meta("info.json"), json.dumps(info, indent=2).encode())
         if not n:
             return

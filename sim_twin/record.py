@@ -191,6 +191,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         images_224_jpeg=jpegs224, state=np.stack(states), action=np.stack(labels),
         action_executed=np.stack(executed), reasoning=reasoning, phase=phases,
         image_stats={IMAGE_224_KEY: _image_stats(f224)},
+        policy_reasoning=actor.trace_column(len(labels)) if actor is not None else None,
         extra={"suite": job.suite, "noise": noisy, "turn": job.turn,
                **({"noise_kind": job.noise_kind} if noisy else {}),
                "attempts": result.attempts,
@@ -227,7 +228,8 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
         raise ValueError(f"noise kind {noise_kind!r}: choose one of {sorted(NOISE_KINDS)}")
     jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn, noise_kind)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
-    writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions)
+    writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions,
+                           policy_reasoning=policy is not None)
     todo = jobs[writer.next_index:]
     bar = _progress(len(jobs), writer.next_index, progress)
     started, frames, skipped, cpu_s, solved = time.perf_counter(), 0, [], 0.0, []

@@ -63,6 +63,9 @@ class PolicyActor:
         self.rng = np.random.default_rng(seed + 15485863)
         self.policy_steps = 0
         self.expert_steps: list[int] = []  # the steps handed to the expert (--expert-prob)
+        # step -> the policy's own trace text, the reasoning its action was conditioned on
+        # (not kept for the expert's steps or under force_upto, where part of it is given)
+        self.traces: dict[int, str] = {}
         reasoner.reset()
 
     def __call__(self, step: int, state, label) -> np.ndarray:
@@ -75,9 +78,15 @@ class PolicyActor:
                                   self.oracle(step, state, label), self.spec.force_upto,
                                   self._proprio(state))
         else:
-            delta, _ = self.reasoner.decide(image, self.instruction, step, self._proprio(state))
+            delta, decision = self.reasoner.decide(image, self.instruction, step,
+                                                   self._proprio(state))
+            self.traces[step] = self.reasoner.policy_text(decision)
         self.policy_steps += 1
         return np.asarray(delta, float)
+
+    def trace_column(self, n_steps: int) -> list[str]:
+        """The policy's trace of each of the episode's steps ("" where it wrote none)."""
+        return [self.traces.get(step, "") for step in range(n_steps)]
 
     def _proprio(self, state):
         """The arm's measured state, for a policy that takes it (None otherwise)."""

@@ -89,3 +89,31 @@ def test_the_command_scores_each_directory_over_the_default_windows(tmp_path, ca
     report = json.loads(capsys.readouterr().out)[str(tmp_path)]
     assert list(report) == ["all", "steps 0-9", "steps 10-29", "steps 30-"]
     assert report["steps 30-"]["steps"] == 5
+
+
+def _trace(subtask: str, relation: str, move: str) -> str:
+    from agent.reasoner import ecot
+    return ecot.format_trace([(ecot.SUBTASK, subtask), (ecot.MOVE_REASONING, relation),
+                              (ecot.MOVE, move)])
+
+
+def test_the_policys_trace_is_scored_against_the_labels_on_its_own_steps_only():
+    from sim_twin.agreement import reasoning_agreement
+    go = "Move to the red cube."
+    above = _trace(go, "The red cube is in front of and below the gripper, so the arm should "
+                       "move forward.", "move forward")
+    dives = _trace(go, "The red cube is below the gripper, so the arm should move down.",
+                   "move down")
+    behind = _trace(go, "The red cube is behind and below the gripper, so the arm should move "
+                        "back.", "move back")
+    labels = [[above, above, above], [behind]]
+    own = [[above, dives, ""], [above]]  # the third step was the expert's
+    r = reasoning_agreement(own, labels)
+    assert r["steps"] == 3 and r["subtask"] == 1.0 and r["move"] == round(1 / 3, 3)
+    # x: the labels name a side on all 3 scored steps; the policy names it once, and the
+    # wrong one once; the labels name no y side; z ("below") is named the same on all 3
+    assert r["side"] == {"x": round(1 / 3, 3), "y": None, "z": 1.0}
+    with pytest.raises(ValueError, match="rollout 1: 2 policy traces for 1 steps"):
+        reasoning_agreement([[above] * 3, [above, above]], labels)
+    with pytest.raises(ValueError, match="1 policy trace sequences against 2"):
+        reasoning_agreement([[above]], labels)

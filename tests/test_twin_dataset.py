@@ -137,6 +137,27 @@ def test_a_killed_recorder_loses_no_completed_episode(tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
+def test_the_writer_refuses_policy_traces_it_was_not_set_up_for(tmp_path):
+    """A dataset either carries every episode's policy traces or none of them, one per step."""
+    from sim_twin.dataset import DatasetWriter, EpisodeData
+    blob = b"not decoded by the writer"
+
+    def episode(traces):
+        z = np.zeros((2, 7), np.float32)
+        return EpisodeData("twin-goal/t", "stack the cubes", 0, [blob] * 2, [blob] * 2, z, z, z,
+                           ["", ""], ["approach"] * 2, {}, {}, policy_reasoning=traces)
+    plain = DatasetWriter(tmp_path / "plain", "twin_demos", 5.0, W, H, ["stack the cubes"])
+    with pytest.raises(ValueError, match="policy traces given"):
+        plain.write(episode(["a", "b"]))
+    rollouts = DatasetWriter(tmp_path / "rollouts", "twin_demos", 5.0, W, H, ["stack the cubes"],
+                             policy_reasoning=True)
+    with pytest.raises(ValueError, match="policy traces missing"):
+        rollouts.write(episode(None))
+    with pytest.raises(ValueError, match="1 policy traces for 2 steps"):
+        rollouts.write(episode(["a"]))
+    assert rollouts.next_index == 0  # nothing half-written
+
+
 def test_planned_path_labels_follow_the_experts_labels_not_the_executed_path():
     """A relabelled rollout's GRIPPER POSITION: this step's TCP, then where the expert's labels
     lead from it; a demonstration's: the TCP's recorded positions at the next steps."""
@@ -251,6 +272,19 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     assert set(np.unique(label[:, 6])) <= {0.0, 1.0}
     for text in t["reasoning"]:
         assert list(ecot.parse_trace(text).tags) == LABEL_TAGS
+    # the policy's own trace beside the label: written on its steps, none on the expert's
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert dataset.POLICY_REASONING_KEY in info["features"]
+    own = dataset.read_table(dataset.episode_paths(out)[0],
+                             [dataset.POLICY_REASONING_KEY])[dataset.POLICY_REASONING_KEY]
+    assert len(own) == 15
+    written = [i for i, text in enumerate(own) if text]
+    assert sorted(written + meta["expert_steps"]) == list(range(15))
+    for i in written:
+        assert own[i].endswith(ecot.ACTION) and ecot.parse_trace(own[i]).get(ecot.TAGS[0]), own[i]
+    from sim_twin.agreement import load_traces, reasoning_agreement
+    scored = reasoning_agreement(*load_traces(out))
+    assert scored["steps"] == meta["policy_steps"] and 0.0 <= scored["subtask"] <= 1.0
 
 
 def test_forced_reasoning_is_the_given_trace_up_to_the_tag():

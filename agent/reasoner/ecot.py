@@ -50,6 +50,13 @@ def relation_words(text: str) -> tuple[str | None, ...]:
     return tuple(out)
 
 
+def same_sides(said: str, meant: str) -> tuple[bool | None, ...]:
+    """Per axis of `RELATION_PAIRS`: whether MOVE REASONING text `said` names the side that
+    `meant` names (None where `meant` names neither)."""
+    return tuple(None if m is None else s == m
+                 for s, m in zip(relation_words(said), relation_words(meant)))
+
+
 def prompt_text(instruction: str) -> str:
     """The ECoT prompt up to `ASSISTANT:`; the first tag (`TASK:`) follows it."""
     return PROMPT_TEMPLATE.format(instruction=instruction.strip().rstrip("?.!").lower())

@@ -125,10 +125,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             k = out.index(action_id) if action_id in out else len(out)
             mine, truth = ecot.parse_trace(tok.decode(out[:k])), ecot.parse_trace(s.reasoning)
             subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
-            said, meant = (ecot.relation_words(t.get(ecot.MOVE_REASONING)) for t in (mine, truth))
-            for axis, side, side_meant in zip("xyz", said, meant):
-                if side_meant is not None:
-                    sides[axis].append(side == side_meant)
+            same = ecot.same_sides(mine.get(ecot.MOVE_REASONING), truth.get(ecot.MOVE_REASONING))
+            for axis, right in zip("xyz", same):
+                if right is not None:
+                    sides[axis].append(right)
             a, b = (sorted(ecot.parse_boxes(t.get(ecot.VISIBLE))) for t in (mine, truth))
             if a and len(a) == len(b) and [n for n, _ in a] == [n for n, _ in b]:
                 box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
