@@ -84,7 +84,23 @@ class StartParams(DriftParams):
     vertical_scale: float = 0.3  # mostly sideways: the side of the target is what it teaches
 
 
-NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams, "start": StartParams}
+@dataclass(frozen=True)
+class DescentParams(DriftParams):
+    """Sideways pushes in the descent, the expert correcting on the way down. The
+    demonstrations descend only once over the object (below 10 cm a label names a depth or
+    sideways side on ~6 % of drift-a's approach and descent steps), so a policy learns "low
+    means over it"; in closed loop it gets low ~6 cm off and never corrects (docs/training.md,
+    session 17)."""
+    start_probability: float = 0.5  # per descent step outside a push
+    burst_steps: tuple[int, int] = (2, 4)
+    magnitude_m: tuple[float, float] = (0.01, 0.02)
+    phases: tuple[str, ...] = ("descend",)
+    seed_offset: int = 155921
+    vertical_scale: float = 0.0  # sideways only: the descent itself goes on
+
+
+NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams, "start": StartParams,
+               "descent": DescentParams}
 
 
 class Perturber:

@@ -6,7 +6,8 @@ import pytest
 
 from sim_twin.expert import Expert
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
-from sim_twin.rollout import (NOISE_KINDS, DriftParams, NoiseParams, Perturber, StartParams,
+from sim_twin.rollout import (NOISE_KINDS, DescentParams, DriftParams, NoiseParams, Perturber,
+                              StartParams,
                               run_episode)
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
@@ -187,6 +188,37 @@ def test_expert_recovers_from_a_start_push(fast_model):
     result = run_episode(sim, Expert(), max_sim_s=40.0, noise=StartParams())
     assert result.success, result
     assert 3 <= result.perturbed_steps <= 8
+
+
+def test_descent_pushes_are_sideways_and_only_in_the_descent():
+    label = np.r_[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]
+    for seed in range(20):
+        p = Perturber(DescentParams(), seed=seed)
+        assert not any((p(phase, label) - label).any()
+                       for phase in ("approach", "grasp", "lift", "carry") for _ in range(5))
+        offsets = [p("descend", label) - label for _ in range(8)]
+        pushed = [o for o in offsets if o.any()]
+        assert pushed, seed  # 8 descent steps at 0.5 a step: a push began
+        for o in pushed:
+            assert o[2] == 0.0 and 0.01 <= np.linalg.norm(o[:3]) <= 0.02  # sideways only
+            assert not o[3:].any()
+
+
+def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model):
+    """The pushes leave the hand below the hover point and off the object (the states a
+    policy that descends too early gets into), and the expert still grasps and solves it."""
+    from sim_twin.annotate import RELATION_M
+    sim = TwinSim(fast_model, TASKS["twin-object/cube_bowl"], 5)
+    body, off_low = sim.episode.stages[0].object, []
+
+    def observe(step, state, label, executed):
+        ee, obj = np.asarray(state.ee_pose[:3]), np.asarray(state.objects[body][:3])
+        if ee[2] < obj[2] + 0.08:
+            off_low.append(float(np.linalg.norm(ee[:2] - obj[:2])))
+    result = run_episode(sim, Expert(), max_sim_s=40.0, noise=DescentParams(), observer=observe)
+    assert result.success, result
+    assert result.perturbed_steps >= 2
+    assert max(off_low) > RELATION_M  # low and off it by more than a side's threshold
 
 
 def test_the_cli_offers_every_noise_kind():

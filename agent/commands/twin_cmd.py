@@ -71,11 +71,14 @@ NO_TURN_HELP = ("the expert keeps the ready pose's yaw instead of turning the ha
 
 def add_noise_kind_argument(parser) -> None:
     """`--noise-kind` (sim_twin.rollout.NOISE_KINDS; named here so the CLI needs no MuJoCo)."""
-    parser.add_argument("--noise-kind", default="bursts", choices=("bursts", "drift", "start"),
+    parser.add_argument("--noise-kind", default="bursts",
+                        choices=("bursts", "drift", "start", "descent"),
                         help="bursts: short pushes in free space (default); drift: longer steady "
                              "offsets in every moving phase, the descent and the carry included, "
                              "the expert's phase read from the state; start: one push off the "
-                             "ready pose from the first step, then the expert's recovery")
+                             "ready pose from the first step, then the expert's recovery; "
+                             "descent: sideways pushes early in each descent, the expert "
+                             "correcting on the way down")
 
 
 def add_policy_arguments(parser) -> None:
