@@ -7,8 +7,7 @@ import pytest
 from sim_twin.expert import Expert
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
 from sim_twin.rollout import (NOISE_KINDS, DescentParams, DriftParams, NoiseParams, Perturber,
-                              StartParams,
-                              run_episode)
+                              StartParams, run_episode)
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
 from sim_twin.sim import TwinSim

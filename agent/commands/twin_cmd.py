@@ -77,8 +77,8 @@ def add_noise_kind_argument(parser) -> None:
                              "offsets in every moving phase, the descent and the carry included, "
                              "the expert's phase read from the state; start: one push off the "
                              "ready pose from the first step, then the expert's recovery; "
-                             "descent: sideways pushes early in each descent, the expert "
-                             "correcting on the way down")
+                             "descent: sideways pushes in the descent, the expert correcting "
+                             "on the way down")
 
 
 def add_policy_arguments(parser) -> None:
