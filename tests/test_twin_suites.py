@@ -212,7 +212,7 @@ def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model):
 
     def observe(step, state, label, executed):
         ee, obj = np.asarray(state.ee_pose[:3]), np.asarray(state.objects[body][:3])
-        if ee[2] < obj[2] + 0.08:
+        if ee[2] < obj[2] + 0.08:  # 2 cm under the hover point (ExpertParams.hover_m, 0.10)
             off_low.append(float(np.linalg.norm(ee[:2] - obj[:2])))
     result = run_episode(sim, Expert(), max_sim_s=40.0, noise=DescentParams(), observer=observe)
     assert result.success, result
