@@ -117,6 +117,58 @@ def test_training_lowers_the_loss_and_resume_is_exact(tiny_data, tmp_path):
     assert model is not None
 
 
+def test_encoder_writes_the_trace_in_its_order(tiny_data):
+    """Whatever order the label wrote, a gripper-first encoder puts GRIPPER POSITION right after
+    VISIBLE OBJECTS, with every step's text unchanged; an order missing a tag is refused."""
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import Encoder, load_steps
+    episodes, _ = load_steps(tiny_data)
+    tok = build_tokenizer()
+    step = episodes[1][2]
+    enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
+    ids, _, _ = enc.encode(step)
+    prompt_len = 1 + len(tok.encode(ecot.prompt_text(step.instruction), add_special_tokens=False))
+    written = ecot.parse_trace(tok.decode(ids[prompt_len:-9]))
+    label = ecot.parse_trace(step.reasoning)
+    assert list(written.tags) == [t for t in ecot.GRIPPER_FIRST_ORDER[:-1] if t in label.tags]
+    assert written.tags != label.tags  # the label is in ECoT's order: this one moved a step
+    assert all(written.get(t) == label.get(t) for t in label.tags if t != ecot.ACTION)
+    with pytest.raises(ValueError, match="every tag once"):
+        Encoder(tok, ecot.BRIDGE_ORDER[1:])
+
+
+def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path):
+    """The checkpoint records --order; the reasoner loads it, and every mode's decision writes
+    the trace in that order. Resuming with another order is refused, naming the first one."""
+    from agent.reasoner.engines import make_engine
+    from agent.reasoner.models.load import load_policy
+    from agent.reasoner.schedulers import Observation, make_scheduler
+    from agent.training.cli import run
+    out = tmp_path / "g"
+    assert run(_args(tiny_data, out, steps=3, stop_after=2, order="gripper-first")) == 0
+    assert json.loads((out / "export" / "config.json").read_text())["order"] == "gripper-first"
+    policy = load_policy(out / "export")
+    assert policy.order == ecot.GRIPPER_FIRST_ORDER
+    engine = make_engine("transformers", policy)
+    try:
+        for mode in ("ecot", "fast"):
+            sched = make_scheduler(mode, engine)
+            frame = np.zeros((224, 224, 3), np.uint8)
+            for t in range(2):
+                d = sched.step(Observation(frame, "pick up the green cube", t))
+                assert [tag for tag, _ in d.steps] == list(ecot.GRIPPER_FIRST_ORDER[:-1])
+            sched.close()
+    finally:
+        engine.close()
+    with pytest.raises(ValueError, match="resume with --order gripper-first"):
+        from agent.training.data import load_data
+        from agent.training.cli import config_from_args, _tokenizer
+        from agent.training.loop import Trainer
+        cfg = config_from_args(_args(tiny_data, out, steps=3, resume=True))
+        episodes, stats, weights, _ = load_data(cfg.data)
+        Trainer(cfg, episodes, stats, _tokenizer(out, episodes, True), weights=weights).load_state()
+
+
 def test_refuses_to_overwrite_a_run(tiny_data, tmp_path):
     from agent.training.cli import run
     assert run(_args(tiny_data, tmp_path / "c", steps=1)) == 0

@@ -4,7 +4,8 @@
     MOVE: ... GRIPPER POSITION: ... ACTION: <7 action tokens>
 
 Bridge checkpoints use `BRIDGE_ORDER`; LIBERO checkpoints put VISIBLE OBJECTS after GRIPPER
-POSITION (`LIBERO_ORDER`). Boxes are `name [x1, y1, x2, y2]` in 256x256 pixels; the gripper
+POSITION (`LIBERO_ORDER`); a twin checkpoint may write GRIPPER POSITION right after VISIBLE
+OBJECTS (`GRIPPER_FIRST_ORDER`), its config.json's "order" names which. Boxes are `name [x1, y1, x2, y2]` in 256x256 pixels; the gripper
 position is 5 future (x, y) points as a flat list of 10 integers.
 """
 
@@ -28,7 +29,13 @@ TAGS: tuple[str, ...] = (TASK, PLAN, VISIBLE, SUBTASK_REASONING, SUBTASK, MOVE_R
 BRIDGE_ORDER: tuple[str, ...] = TAGS
 LIBERO_ORDER: tuple[str, ...] = (TASK, PLAN, SUBTASK_REASONING, SUBTASK, MOVE_REASONING, MOVE,
                                  GRIPPER, VISIBLE, ACTION)
-ORDERS: dict[str, tuple[str, ...]] = {"bridge": BRIDGE_ORDER, "libero": LIBERO_ORDER}
+# The gripper's points before the reasoning about where to move: MOVE REASONING's side of the
+# target is then a comparison of the target's box with the gripper's first point, both already
+# written (session 18: a model that writes the points after MOVE learned a height shortcut).
+GRIPPER_FIRST_ORDER: tuple[str, ...] = (TASK, PLAN, VISIBLE, GRIPPER, SUBTASK_REASONING, SUBTASK,
+                                        MOVE_REASONING, MOVE, ACTION)
+ORDERS: dict[str, tuple[str, ...]] = {"bridge": BRIDGE_ORDER, "libero": LIBERO_ORDER,
+                                      "gripper-first": GRIPPER_FIRST_ORDER}
 # MOVE REASONING's sides of the target from the gripper, per base-frame axis x, y, z:
 # (the negative side's words, the positive side's).
 RELATION_PAIRS: tuple[tuple[str, str], ...] = (("behind", "in front of"),

@@ -10,6 +10,8 @@ import time
 from dataclasses import asdict, fields
 from pathlib import Path
 
+from agent.reasoner import ecot
+
 from .loop import TrainConfig
 
 
@@ -82,6 +84,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "
                         "and cosines of its value, SCALE times the rows' mean norm, so a "
                         "pixel's order is linear in its embedding (0: off)")
+    p.add_argument("--order", choices=tuple(ecot.ORDERS), default=TrainConfig.order,
+                   help="the trace's order of reasoning steps: bridge (ECoT's), or gripper-first "
+                        "(GRIPPER POSITION right after VISIBLE OBJECTS, before the reasoning about "
+                        "the move); the checkpoint records it for the reasoner")
     p.add_argument("--vision-only", action="store_true",
                    help="train the vision tower alone on the auxiliary heads (needs a --box-, "
                         "--point- or --state-weight > 0); no decoder pass, so a larger "

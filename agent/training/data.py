@@ -226,8 +226,10 @@ def point_targets(reasoning: str, classes: dict[str, int], grid: int,
 class Encoder:
     """Builds (ids, labels, groups) for one step; caches the per-text encodings."""
 
-    def __init__(self, tokenizer):
-        self.tok = tokenizer
+    def __init__(self, tokenizer, order: tuple[str, ...] = ecot.BRIDGE_ORDER):
+        if sorted(order) != sorted(ecot.TAGS) or order[-1] != ecot.ACTION:
+            raise ValueError(f"order {order}: every tag once, {ecot.ACTION} last")
+        self.tok, self.order = tokenizer, order
         self.actions = ActionTokenizer(len(tokenizer))
         self.tag_id = {t: tokenizer.convert_tokens_to_ids(t) for t in ecot.TAGS}
         for tag, tid in self.tag_id.items():
@@ -242,8 +244,10 @@ class Encoder:
         return ids
 
     def trace_ids(self, reasoning: str) -> list[tuple[str, list[int]]]:
-        return [(tag, self._enc(" " + text) if text else [])
-                for tag, text in ecot.parse_trace(reasoning).steps if tag != ecot.ACTION]
+        """The trace's steps in this encoder's order (whatever order the label wrote them in)."""
+        texts = dict(ecot.parse_trace(reasoning).steps)
+        return [(tag, self._enc(" " + texts[tag]) if texts[tag] else [])
+                for tag in self.order[:-1] if tag in texts]
 
     def encode(self, step: Step, trace_from: Step | None = None):
         """ids, labels, groups (group index per label, -1 where unlabelled)."""

@@ -85,6 +85,8 @@ class TrainConfig:
                                  # row too) the sines and cosines of its value, this many times
                                  # the rows' mean norm (0: off; session 14): "156 > 128" becomes
                                  # linear in the embeddings the side words are read from
+    order: str = "bridge"        # the trace's order of reasoning steps (ecot.ORDERS), written to
+                                 # the checkpoint's config.json for the reasoner to follow
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -172,7 +174,9 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         random.seed(cfg.seed)
         train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed, weights)
-        self.enc = D.Encoder(tokenizer)
+        if cfg.order not in ecot.ORDERS:
+            raise ValueError(f"order = {cfg.order!r}: choose one of {', '.join(ecot.ORDERS)}")
+        self.enc = D.Encoder(tokenizer, ecot.ORDERS[cfg.order])
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
                                  cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness,
                                  shift_labels=cfg.shift_labels)
@@ -344,6 +348,10 @@ class Trainer:
         if not path.exists():
             return False
         state = torch.load(path, weights_only=False)
+        first_order = state.get("config", {}).get("order", "bridge")
+        if first_order != self.cfg.order:
+            raise ValueError(f"{path}: that run trains the {first_order!r} order, this one "
+                             f"{self.cfg.order!r}; resume with --order {first_order}")
         self.model.load_state_dict(state["model"])
         mine = sorted(self.aux.state_dict()) if self.aux is not None else []
         if sorted(state.get("aux", {})) != mine or state.get("box_names", []) != self.box_names:
@@ -369,6 +377,7 @@ class Trainer:
         self.model.save(tmp, tokenizer=self.tok, stats=self.stats)
         self.model.train()
         meta = json.loads((tmp / "config.json").read_text())
+        meta["order"] = self.cfg.order  # the reasoner writes the trace in this order (models/load.py)
         meta["training"] = {"steps": self.step, "seed": self.cfg.seed, "data": self.cfg.data,
                             "batch_size": self.cfg.batch_size, "train_steps_in_data": self.n_train_steps}
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
