@@ -137,7 +137,7 @@ def test_encoder_writes_the_trace_in_its_order(tiny_data):
         Encoder(tok, ecot.BRIDGE_ORDER[1:])
 
 
-def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path):
+def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path, capsys):
     """The checkpoint records --order; the reasoner loads it, and every mode's decision writes
     the trace in that order. Resuming with another order is refused, naming the first one."""
     from agent.reasoner.engines import make_engine
@@ -160,13 +160,7 @@ def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path):
             sched.close()
     finally:
         engine.close()
-    with pytest.raises(ValueError, match="resume with --order gripper-first"):
-        from agent.training.data import load_data
-        from agent.training.cli import config_from_args, _tokenizer
-        from agent.training.loop import Trainer
-        cfg = config_from_args(_args(tiny_data, out, steps=3, resume=True))
-        episodes, stats, weights, _ = load_data(cfg.data)
-        Trainer(cfg, episodes, stats, _tokenizer(out, episodes, True), weights=weights).load_state()
+    _refused(capsys, _args(tiny_data, out, steps=3, resume=True), "resume with --order gripper-first")
 
 
 def test_refuses_to_overwrite_a_run(tiny_data, tmp_path):
