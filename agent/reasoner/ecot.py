@@ -5,8 +5,9 @@
 
 Bridge checkpoints use `BRIDGE_ORDER`; LIBERO checkpoints put VISIBLE OBJECTS after GRIPPER
 POSITION (`LIBERO_ORDER`); a twin checkpoint may write GRIPPER POSITION right after VISIBLE
-OBJECTS (`GRIPPER_FIRST_ORDER`), its config.json's "order" names which. Boxes are `name [x1, y1, x2, y2]` in 256x256 pixels; the gripper
-position is 5 future (x, y) points as a flat list of 10 integers.
+OBJECTS (`GRIPPER_FIRST_ORDER`), its config.json's "order" names which. Boxes are
+`name [x1, y1, x2, y2]` in 256x256 pixels; the gripper position is 5 future (x, y) points as a
+flat list of 10 integers.
 """
 
 from __future__ import annotations
