@@ -14,20 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
 SMALL_BOX_PX = 20  # in the labels' 256 px frame: the cubes are 9-12 px, the bowl and plate 25-30
 FOUND_PX = 6.0     # about 2 cm on the table
 MIN_MOVE_M = 0.005  # a label moves along an axis: same_way here, sim_twin.agreement's too
-
-
-def checkpoint_order(ckpt_dir: str) -> tuple[str, ...]:
-    """The order of reasoning steps a twin checkpoint was trained on (config.json's "order")."""
-    from agent.reasoner import ecot
-    meta = json.loads((Path(ckpt_dir) / "config.json").read_text())
-    return ecot.ORDERS[meta.get("order", "bridge")]
 
 
 def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 256,
@@ -37,11 +29,12 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner.actions import ActionTokenizer, load_stats
+    from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy
     from . import data as D
     model = TwinPolicy.load(ckpt_dir).eval()
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
-    enc, acts = D.Encoder(tok, checkpoint_order(ckpt_dir)), ActionTokenizer(len(tok))
+    enc, acts = D.Encoder(tok, twin_order(ckpt_dir)), ActionTokenizer(len(tok))
     stats = load_stats(f"{ckpt_dir}/dataset_statistics.json")
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in ep]
@@ -91,6 +84,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
     from agent.reasoner.actions import ActionTokenizer, load_stats
+    from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
     if first_steps < 0:
@@ -99,7 +93,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
     acts, stats = ActionTokenizer(len(tok)), load_stats(f"{ckpt_dir}/dataset_statistics.json")
     action_id = tok.convert_tokens_to_ids(ecot.ACTION)
-    enc = D.Encoder(tok, checkpoint_order(ckpt_dir))
+    enc = D.Encoder(tok, twin_order(ckpt_dir))
     if force_upto is not None and force_upto not in ecot.TAGS[:-1]:
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")

@@ -67,10 +67,16 @@ def action_vocab_size(tok) -> int:
     return len(tok) if "<act_0>" in tok.get_vocab() else int(tok.vocab_size)
 
 
+def twin_order(ckpt: str | Path) -> tuple[str, ...]:
+    """The order of reasoning steps a twin checkpoint was trained on (its config.json's "order",
+    written by the trainer; ECoT's Bridge order where it has none)."""
+    meta = json.loads((Path(ckpt) / "config.json").read_text())
+    return ecot.ORDERS[meta.get("order", "bridge")]
+
+
 def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     from .twin import TwinPolicy, preprocess
     model = TwinPolicy.load(ckpt, dtype).to(device)
-    meta = json.loads((ckpt / "config.json").read_text())
     lm = _quantize(model.llm, quantize)
     table = wrap_embeddings(lm, model.cfg.num_image_tokens)
     tok = _tokenizer(ckpt)
@@ -82,7 +88,7 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     return PolicyModel(name=ckpt.name, layout="twin", lm=lm, tokenizer=tok,
                        actions=ActionTokenizer(action_vocab_size(tok)), stats=None,
                        num_image_tokens=model.cfg.num_image_tokens, encoder=encoder, ckpt_dir=ckpt,
-                       order=ecot.ORDERS[meta.get("order", "bridge")], images=table,
+                       order=twin_order(ckpt), images=table,
                        llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
                        proprio_mean=model.cfg.proprio_mean)
 
