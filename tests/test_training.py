@@ -138,8 +138,8 @@ def test_encoder_writes_the_trace_in_its_order(tiny_data):
 
 
 def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path, capsys):
-    """The checkpoint records --order; the reasoner loads it, and every mode's decision writes
-    the trace in that order. Resuming with another order is refused, naming the first one."""
+    """The checkpoint records --order; the reasoner loads it, and the ecot and fast modes write
+    their decisions' traces in it. Resuming with another order is refused, naming the first one."""
     from agent.reasoner.engines import make_engine
     from agent.reasoner.models.load import load_policy
     from agent.reasoner.schedulers import Observation, make_scheduler
