@@ -99,8 +99,18 @@ class DescentParams(DriftParams):
     vertical_scale: float = 0.0  # sideways only: the descent itself goes on
 
 
+@dataclass(frozen=True)
+class WideDescentParams(DescentParams):
+    """Descent pushes two to three times as large. `DescentParams` leaves the hand a median
+    3-7 px (in the 224 px image) off the object below 10 cm, where a policy's closed loop gets
+    there ~14 px off (docs/training.md, session 18): its low, well-off states were not in the
+    demonstrations."""
+    magnitude_m: tuple[float, float] = (0.025, 0.04)
+    seed_offset: int = 160001
+
+
 NOISE_KINDS = {"bursts": NoiseParams, "drift": DriftParams, "start": StartParams,
-               "descent": DescentParams}
+               "descent": DescentParams, "descent-wide": WideDescentParams}
 
 
 class Perturber:

@@ -7,7 +7,7 @@ import pytest
 from sim_twin.expert import Expert
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
 from sim_twin.rollout import (NOISE_KINDS, DescentParams, DriftParams, NoiseParams, Perturber,
-                              StartParams, run_episode)
+                              StartParams, WideDescentParams, run_episode)
 from sim_twin.scene import build_model
 from sim_twin.services import parse_reset, twin_state
 from sim_twin.sim import TwinSim
@@ -189,23 +189,29 @@ def test_expert_recovers_from_a_start_push(fast_model):
     assert 3 <= result.perturbed_steps <= 8
 
 
-def test_descent_pushes_are_sideways_and_only_in_the_descent():
+@pytest.mark.parametrize("params", [DescentParams(), WideDescentParams()],
+                         ids=["descent", "descent-wide"])
+def test_descent_pushes_are_sideways_and_only_in_the_descent(params):
     label = np.r_[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]
+    low, high = params.magnitude_m
     for seed in range(20):
-        p = Perturber(DescentParams(), seed=seed)
+        p = Perturber(params, seed=seed)
         assert not any((p(phase, label) - label).any()
                        for phase in ("approach", "grasp", "lift", "carry") for _ in range(5))
         offsets = [p("descend", label) - label for _ in range(8)]
         pushed = [o for o in offsets if o.any()]
         assert pushed, seed  # 8 descent steps at 0.5 a step: a push began
         for o in pushed:
-            assert o[2] == 0.0 and 0.01 <= np.linalg.norm(o[:3]) <= 0.02  # sideways only
+            assert o[2] == 0.0 and low <= np.linalg.norm(o[:3]) <= high  # sideways only
             assert not o[3:].any()
 
 
-def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model):
+@pytest.mark.parametrize("params,off_m", [(DescentParams(), None), (WideDescentParams(), 0.03)],
+                         ids=["descent", "descent-wide"])
+def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model, params, off_m):
     """The pushes leave the hand below the hover point and off the object (the states a
-    policy that descends too early gets into), and the expert still grasps and solves it."""
+    policy that descends too early gets into), and the expert still grasps and solves it.
+    The wide pushes leave it further off: 3 cm, the closed loop's ~14 px low down."""
     from sim_twin.annotate import RELATION_M
     sim = TwinSim(fast_model, TASKS["twin-object/cube_bowl"], 5)
     body, off_low = sim.episode.stages[0].object, []
@@ -214,10 +220,10 @@ def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model):
         ee, obj = np.asarray(state.ee_pose[:3]), np.asarray(state.objects[body][:3])
         if ee[2] < obj[2] + 0.08:  # 2 cm under the hover point (ExpertParams.hover_m, 0.10)
             off_low.append(float(np.linalg.norm(ee[:2] - obj[:2])))
-    result = run_episode(sim, Expert(), max_sim_s=40.0, noise=DescentParams(), observer=observe)
+    result = run_episode(sim, Expert(), max_sim_s=40.0, noise=params, observer=observe)
     assert result.success, result
     assert result.perturbed_steps >= 2
-    assert max(off_low) > RELATION_M  # low and off it by more than a side's threshold
+    assert max(off_low) > (off_m or RELATION_M)  # low and off it by more than a side's threshold
 
 
 def test_the_cli_offers_every_noise_kind():

@@ -72,13 +72,14 @@ NO_TURN_HELP = ("the expert keeps the ready pose's yaw instead of turning the ha
 def add_noise_kind_argument(parser) -> None:
     """`--noise-kind` (sim_twin.rollout.NOISE_KINDS; named here so the CLI needs no MuJoCo)."""
     parser.add_argument("--noise-kind", default="bursts",
-                        choices=("bursts", "drift", "start", "descent"),
+                        choices=("bursts", "drift", "start", "descent", "descent-wide"),
                         help="bursts: short pushes in free space (default); drift: longer steady "
                              "offsets in every moving phase, the descent and the carry included, "
                              "the expert's phase read from the state; start: one push off the "
                              "ready pose from the first step, then the expert's recovery; "
                              "descent: sideways pushes in the descent, the expert correcting "
-                             "on the way down")
+                             "on the way down; descent-wide: the same, pushes of 2.5-4 cm a "
+                             "step (the descent's 1-2 cm)")
 
 
 def add_policy_arguments(parser) -> None:
