@@ -47,6 +47,12 @@ class ExpertParams:
     # they close: 48 of 48 solved either way, docs/training.md), and a policy that cannot see
     # a 10 px cube's yaw cannot learn it: demonstrations without it are easier to imitate.
     turn: bool = True
+    # Approach down first: reach the hover height straight down, then go over the object at
+    # it (False: the straight line to the hover point). The straight line reaches the hover
+    # height only over the object, so a policy learns "at the hover height means over it" and
+    # in closed loop dives there ~20 cm off (docs/training.md, session 19); down-first
+    # demonstrations cross that height far off, their labels going sideways.
+    down_first: bool = False
 
 
 def yaw_of(quaternion_xyzw) -> float:
@@ -178,6 +184,9 @@ class Expert:
         if phase == "approach":
             if self._reached(ee, above_obj):
                 self._advance("descend")
+            elif (p.down_first and ee[2] > above_obj[2] + p.at_m
+                  and np.linalg.norm(ee[:2] - above_obj[:2]) > p.at_m):
+                return np.r_[ee[:2], above_obj[2]], 1.0
             return above_obj, 1.0
         # A phase reached on this step acts as the next phase at once (the hand closes on the
         # step it reaches the object, opens on the step it reaches the release point): a step

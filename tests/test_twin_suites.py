@@ -4,7 +4,7 @@ the staged expert in closed loop (one task of each kind) and noise injection."""
 import numpy as np
 import pytest
 
-from sim_twin.expert import Expert
+from sim_twin.expert import Expert, ExpertParams
 from sim_twin.objects import POOL, UNSEEN_COLOURS, spec
 from sim_twin.rollout import (NOISE_KINDS, DescentParams, DriftParams, NoiseParams, Perturber,
                               StartParams, WideDescentParams, run_episode)
@@ -224,6 +224,29 @@ def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model, 
     assert result.success, result
     assert result.perturbed_steps >= 2
     assert max(off_low) > (off_m or RELATION_M)  # low and off it by more than a side's threshold
+
+
+def test_a_down_first_expert_crosses_the_hover_height_off_the_object_and_solves(fast_model):
+    """Down first, the approach's first labels go straight down, and the hand is at the hover
+    height well off the object (labels going sideways there): states the straight-line
+    expert never shows on this layout."""
+    far_at_hover = {}
+    for down_first in (False, True):
+        sim = TwinSim(fast_model, TASKS["twin-spatial/left_cube_bowl"], 7)
+        body, labels, far = sim.episode.stages[0].object, [], []
+
+        def observe(step, state, label, executed):
+            ee, obj = np.asarray(state.ee_pose[:3]), np.asarray(state.objects[body][:3])
+            labels.append(label)
+            if ee[2] < obj[2] + 0.12 and np.linalg.norm(ee[:2] - obj[:2]) > 0.05:
+                far.append(np.linalg.norm(label[:2]))
+        expert = Expert(ExpertParams(turn=False, down_first=down_first))
+        result = run_episode(sim, expert, max_sim_s=40.0, observer=observe)
+        assert result.success, (down_first, result)
+        far_at_hover[down_first] = far
+    assert not far_at_hover[False]
+    assert len(far_at_hover[True]) >= 5 and np.median(far_at_hover[True]) > 0.01  # sideways
+    assert np.linalg.norm(labels[0][:2]) < 1e-6 and labels[0][2] < 0  # straight down first
 
 
 def test_the_cli_offers_every_noise_kind():
