@@ -50,7 +50,7 @@ class ExpertParams:
     # Approach down first: reach the hover height straight down, then go over the object at
     # it (False: the straight line to the hover point). The straight line reaches the hover
     # height only over the object, so a policy learns "at the hover height means over it" and
-    # in closed loop dives there ~20 cm off (docs/training.md, session 19); down-first
+    # in closed loop dives there ~25 cm off (docs/training.md, session 19); down-first
     # demonstrations cross that height far off, their labels going sideways.
     down_first: bool = False
 
