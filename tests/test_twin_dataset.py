@@ -239,6 +239,23 @@ def test_drifted_demonstrations_label_the_experts_path_not_the_pushed_one(tmp_pa
     assert pushed > 2, pushed  # the executed path is another one: the check can tell them apart
 
 
+def test_a_down_first_recording_says_so_and_its_labels_go_straight_down_first(tmp_path):
+    """`--down-first` reaches the recorder's expert: the episode's metadata names it, and the
+    first labels go straight down (no sideways move) from the ready pose."""
+    from sim_twin.record import record
+    from sim_twin.serve import choose_gl
+    choose_gl()
+    out = tmp_path / "down"
+    report = record("twin-object", 1, str(out), workers=1, width=W, height=H,
+                    noise_fraction=0.0, seed0=11, progress=False, turn=False, down_first=True)
+    assert report["episodes_written"] == 1
+    meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    assert meta["down_first"] is True
+    label = np.array(dataset.read_table(dataset.episode_paths(out)[0], ["action"])["action"])
+    assert np.abs(label[:3, :2]).max() < 1e-6 and (label[:3, 2] < 0).all()
+    assert np.abs(label[:, :2]).max() > 0.01  # and then it goes over the object
+
+
 def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     """`record --policy`: the shipped twin policy drives (the expert on --expert-prob of the
     steps), every step is labelled with the expert's action and ECoT reasoning, and the episode
