@@ -211,7 +211,7 @@ def test_descent_pushes_are_sideways_and_only_in_the_descent(params):
 def test_expert_recovers_from_descent_pushes_low_and_off_the_object(fast_model, params, off_m):
     """The pushes leave the hand below the hover point and off the object (the states a
     policy that descends too early gets into), and the expert still grasps and solves it.
-    The wide pushes leave it further off: 3 cm, the closed loop's ~14 px low down."""
+    The wide pushes leave it further off: over 3 cm (the plain ones: ~2 cm on this layout)."""
     from sim_twin.annotate import RELATION_M
     sim = TwinSim(fast_model, TASKS["twin-object/cube_bowl"], 5)
     body, off_low = sim.episode.stages[0].object, []
