@@ -230,7 +230,7 @@ def test_a_down_first_expert_crosses_the_hover_height_off_the_object_and_solves(
     """Down first, the approach's first labels go straight down, and the hand is at the hover
     height well off the object (labels going sideways there): states the straight-line
     expert never shows on this layout."""
-    far_at_hover = {}
+    far_at_hover, first_label = {}, {}
     for down_first in (False, True):
         sim = TwinSim(fast_model, TASKS["twin-spatial/left_cube_bowl"], 7)
         body, labels, far = sim.episode.stages[0].object, [], []
@@ -243,10 +243,11 @@ def test_a_down_first_expert_crosses_the_hover_height_off_the_object_and_solves(
         expert = Expert(ExpertParams(turn=False, down_first=down_first))
         result = run_episode(sim, expert, max_sim_s=40.0, observer=observe)
         assert result.success, (down_first, result)
-        far_at_hover[down_first] = far
+        far_at_hover[down_first], first_label[down_first] = far, labels[0]
     assert not far_at_hover[False]
     assert len(far_at_hover[True]) >= 5 and np.median(far_at_hover[True]) > 0.01  # sideways
-    assert np.linalg.norm(labels[0][:2]) < 1e-6 and labels[0][2] < 0  # straight down first
+    down = first_label[True]
+    assert np.linalg.norm(down[:2]) < 1e-6 and down[2] < 0  # straight down first
 
 
 def test_the_cli_offers_every_noise_kind():
