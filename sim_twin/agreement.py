@@ -14,7 +14,12 @@ Where the rollout keeps the policy's own trace (`policy.reasoning`, since sessio
 report's `reasoning` part compares it with the label's trace on the policy's steps: the share
 whose SUBTASK and whose MOVE are the label's, and per axis, of the steps whose label's MOVE
 REASONING names the target's side from the gripper, the share where the policy's names the
-same side (the free-running check's `side_acc`, on the closed loop's own states).
+same side (the free-running check's `side_acc`, on the closed loop's own states), and the share
+where it names no side at all. The same shares are then split by whether the policy's own
+numbers were right on the step (`grounded`: every labelled object listed under its name with
+its box centre within `FOUND_PX` of the label's, and the gripper's first point within
+`FOUND_PX` of the label's): a side wrong on grounded steps is the relation from the two points
+to the word, one wrong on the others may be the boxes or the point it was read from.
 
 `python -m sim_twin.agreement DIR [DIR ...] [--windows 0:10,10:30,30:]`"""
 
@@ -27,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.training.metrics import MIN_MOVE_M  # one bound for the offline and closed-loop figure
+from agent.training.metrics import FOUND_PX, MIN_MOVE_M, centre_px  # the offline check's bounds
 AXES = ("x", "y", "z")
 WINDOWS = ((0, 10), (10, 30), (30, None))
 
@@ -95,12 +100,18 @@ def load_rollouts(root: str | Path) -> tuple[list[np.ndarray], list[np.ndarray],
 
 def reasoning_agreement(own: list[list[str]], labels: list[list[str]]) -> dict:
     """`own`, `labels`: per rollout, the policy's trace text per step ("" where it wrote none)
-    and the label's. -> {"steps": n, "subtask": share, "move": share, "side": {"x": share, ...}}
-    over the steps with a trace of the policy's; a share without steps to score is None."""
+    and the label's. -> {"steps": n, "subtask": share, "move": share, "side": {"x": share, ...},
+    "side_none": {"x": share, ...}, "grounded": {"steps": n, "side": ..., "side_none": ...},
+    "ungrounded": {the same}} over the steps with a trace of the policy's; `side_none`: of the
+    steps whose label names a side, the share where the policy's names none; `grounded`: the
+    steps whose own boxes and gripper point were right (`grounded()`). A share without steps
+    to score is None."""
     from agent.reasoner import ecot
     if len(own) != len(labels):
         raise ValueError(f"{len(own)} policy trace sequences against {len(labels)} label ones")
-    subtask, move, sides = [], [], {axis: [] for axis in AXES}
+    subtask, move = [], []
+    # per part: the steps scored, and per axis the (said, meant) sides where the label names one
+    parts = {part: [0, {axis: [] for axis in AXES}] for part in ("all", "grounded", "ungrounded")}
     for i, (mine_ep, truth_ep) in enumerate(zip(own, labels)):
         if len(mine_ep) != len(truth_ep):
             raise ValueError(f"rollout {i}: {len(mine_ep)} policy traces for {len(truth_ep)} steps")
@@ -110,13 +121,39 @@ def reasoning_agreement(own: list[list[str]], labels: list[list[str]]) -> dict:
             mine, truth = ecot.parse_trace(text), ecot.parse_trace(label)
             subtask.append(mine.get(ecot.SUBTASK).strip() == truth.get(ecot.SUBTASK).strip())
             move.append(mine.get(ecot.MOVE).strip() == truth.get(ecot.MOVE).strip())
-            same = ecot.same_sides(mine.get(ecot.MOVE_REASONING), truth.get(ecot.MOVE_REASONING))
-            for axis, right in zip(AXES, same):
-                if right is not None:
-                    sides[axis].append(right)
+            said = ecot.relation_words(mine.get(ecot.MOVE_REASONING))
+            meant = ecot.relation_words(truth.get(ecot.MOVE_REASONING))
+            for part in ("all", "grounded" if grounded(mine, truth) else "ungrounded"):
+                parts[part][0] += 1
+                for axis, a, b in zip(AXES, said, meant):
+                    if b is not None:
+                        parts[part][1][axis].append((a, b))
     share = lambda v: round(float(np.mean(v)), 3) if v else None
+
+    def scored(part: str) -> dict:
+        steps, named = parts[part]
+        return {"steps": steps,
+                "side": {axis: share([a == b for a, b in v]) for axis, v in named.items()},
+                "side_none": {axis: share([a is None for a, _ in v]) for axis, v in named.items()}}
+    every = scored("all")
     return {"steps": len(subtask), "subtask": share(subtask), "move": share(move),
-            "side": {axis: share(v) for axis, v in sides.items()}}
+            "side": every["side"], "side_none": every["side_none"],
+            "grounded": scored("grounded"), "ungrounded": scored("ungrounded")}
+
+
+def grounded(mine, truth, px: float = FOUND_PX) -> bool:
+    """Whether a policy's trace (`ecot.Trace`) has the numbers its MOVE REASONING is read from
+    right: every object the label's VISIBLE OBJECTS lists has a box of that name in the
+    policy's whose centre is within `px` of it, and the policy's first GRIPPER POSITION point
+    is within `px` of the label's (the label listing no objects or no point: not grounded)."""
+    from agent.reasoner import ecot
+    theirs = ecot.parse_boxes(truth.get(ecot.VISIBLE))
+    ours = ecot.parse_boxes(mine.get(ecot.VISIBLE))
+    if not theirs or not all(any(n == name and centre_px(b, box) <= px for n, b in ours)
+                             for name, box in theirs):
+        return False
+    a, b = ecot.parse_gripper(mine.get(ecot.GRIPPER)), ecot.parse_gripper(truth.get(ecot.GRIPPER))
+    return bool(a and b) and float(np.hypot(a[0][0] - b[0][0], a[0][1] - b[0][1])) <= px
 
 
 def load_traces(root: str | Path) -> tuple[list[list[str]], list[list[str]]] | None:

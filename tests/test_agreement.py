@@ -91,10 +91,11 @@ def test_the_command_scores_each_directory_over_the_default_windows(tmp_path, ca
     assert report["steps 30-"]["steps"] == 5
 
 
-def _trace(subtask: str, relation: str, move: str) -> str:
+def _trace(subtask: str, relation: str, move: str, boxes: str = "", points: str = "") -> str:
     from agent.reasoner import ecot
-    return ecot.format_trace([(ecot.SUBTASK, subtask), (ecot.MOVE_REASONING, relation),
-                              (ecot.MOVE, move)])
+    seen = [(ecot.VISIBLE, boxes), (ecot.GRIPPER, points)] if boxes or points else []
+    return ecot.format_trace(seen + [(ecot.SUBTASK, subtask), (ecot.MOVE_REASONING, relation),
+                                     (ecot.MOVE, move)])
 
 
 def test_the_policys_trace_is_scored_against_the_labels_on_its_own_steps_only():
@@ -117,3 +118,28 @@ def test_the_policys_trace_is_scored_against_the_labels_on_its_own_steps_only():
         reasoning_agreement([[above] * 3, [above, above]], labels)
     with pytest.raises(ValueError, match="1 policy trace sequences against 2"):
         reasoning_agreement([[above]], labels)
+
+
+def test_the_sides_are_split_by_whether_the_policys_own_boxes_and_point_were_right():
+    from sim_twin.agreement import reasoning_agreement
+    go, rel = "Move to the red cube.", "The red cube is {} and below the gripper, so the arm should move."
+    cube, bowl = "a red cube [100, 150, 110, 160], a bowl [60, 100, 90, 130]", "[128, 90, 128, 96]"
+    left, right, under = (rel.format(w) for w in ("to the left of", "to the right of", "under"))
+    label = _trace(go, left, "move left", cube, bowl)
+    near = _trace(go, right, "move right", "a red cube [103, 153, 113, 163], a bowl [60, 100, 90, 130]",
+                  "[130, 92, 130, 98]")  # centres 4.2 / 2.8 px off: grounded, the side wrong
+    off_box = _trace(go, left, "move left", "a red cube [110, 150, 120, 160], a bowl [60, 100, 90, 130]",
+                     bowl)  # the cube's centre 10 px off
+    no_bowl = _trace(go, under.replace("under", "below").replace(" and below", ""), "move down",
+                     "a red cube [100, 150, 110, 160]", bowl)  # the bowl not listed; no y side named
+    off_point = _trace(go, left, "move left", cube, "[140, 90, 140, 96]")  # the point 12 px off
+    r = reasoning_agreement([[near, off_box, no_bowl, off_point]], [[label] * 4])
+    assert r["steps"] == 4 and r["side"]["y"] == 0.5 and r["side_none"]["y"] == 0.25
+    assert r["grounded"] == {"steps": 1, "side": {"x": None, "y": 0.0, "z": 1.0},
+                             "side_none": {"x": None, "y": 0.0, "z": 0.0}}
+    assert r["ungrounded"]["steps"] == 3
+    assert r["ungrounded"]["side"]["y"] == round(2 / 3, 3)
+    assert r["ungrounded"]["side_none"]["y"] == round(1 / 3, 3)
+    # a label without boxes or points leaves every step ungrounded
+    bare = _trace(go, left, "move left")
+    assert reasoning_agreement([[near]], [[bare]])["grounded"]["steps"] == 0

@@ -136,7 +136,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                 box.append(np.mean([np.abs(np.subtract(x, y)).mean() for (_, x), (_, y) in zip(a, b)]))
             for name, xy in b:
                 size = "small" if xy[2] - xy[0] < SMALL_BOX_PX else "large"
-                found[size].append(any(n == name and _centre_px(x, xy) <= FOUND_PX for n, x in a))
+                found[size].append(any(n == name and centre_px(x, xy) <= FOUND_PX for n, x in a))
             if len(out) < k + 8:
                 missing += 1
                 continue
@@ -164,7 +164,8 @@ def same_way(moves) -> dict[str, float | None]:
     return out
 
 
-def _centre_px(a, b) -> float:
+def centre_px(a, b) -> float:
+    """The distance (px) between the centres of two [x1, y1, x2, y2] boxes."""
     return float(np.hypot((a[0] + a[2] - b[0] - b[2]) / 2, (a[1] + a[3] - b[1] - b[3]) / 2))
 
 
