@@ -225,6 +225,88 @@ def test_shifted_labels_move_with_the_image(tiny_data):
         assert abs(gx - (112 + (px - 100) * scale)) <= 1 and abs(gy - (112 + (py - 100) * scale)) <= 1
 
 
+_FLIP_TRACE = ecot.format_trace([
+    (ecot.TASK, "Put the red cube in the bowl."),
+    (ecot.VISIBLE, "a bowl [60, 100, 90, 130], a red cube [140, 150, 150, 160]"),
+    (ecot.SUBTASK, "Move to the red cube."),
+    (ecot.MOVE_REASONING, "The red cube is in front of, to the left of and below the gripper, "
+                          "so the arm should move left down."),
+    (ecot.MOVE, "move left down"),
+    (ecot.GRIPPER, "[120, 90, 121, 95, 122, 100, 123, 105, 124, 110]")])
+
+
+def test_flip_side_mirrors_the_target_about_the_gripper_and_swaps_the_sideways_word():
+    """The target's box (its centre 25 px right of the gripper's column, on the image's
+    "left") mirrored to 25 px the other way, the sideways word swapped, the rest as it was;
+    None where the flip would not be clean."""
+    from agent.training.data import flip_side
+    flipped = ecot.parse_trace(flip_side(_FLIP_TRACE))
+    label = ecot.parse_trace(_FLIP_TRACE)
+    assert ecot.parse_boxes(flipped.get(ecot.VISIBLE)) == [("a bowl", (60, 100, 90, 130)),
+                                                          ("a red cube", (90, 150, 100, 160))]
+    assert flipped.get(ecot.MOVE_REASONING) == (
+        "The red cube is in front of, to the right of and below the gripper, so the arm should "
+        "move left down.")
+    assert ecot.relation_words(flipped.get(ecot.MOVE_REASONING)) == (
+        "in front of", "to the right of", "below")
+    assert all(flipped.get(t) == label.get(t) for t in label.tags
+               if t not in (ecot.VISIBLE, ecot.MOVE_REASONING))
+    assert flip_side(flip_side(_FLIP_TRACE)) == _FLIP_TRACE  # mirrored back
+
+    def variant(**texts):
+        return ecot.format_trace([(t, texts.get(t, x)) for t, x in label.steps])
+    mr = label.get(ecot.MOVE_REASONING)
+    for bad in (variant(**{ecot.MOVE_REASONING: mr.replace("left of", "right of", 1)}),
+                variant(**{ecot.VISIBLE: "a red cube [60, 100, 70, 110], a red cube [140, 150, 150, 160]"}),
+                variant(**{ecot.VISIBLE: "a red cube [120, 150, 122, 160]"}),   # 1 px off the column
+                variant(**{ecot.GRIPPER: "[30, 90]", ecot.VISIBLE: "a red cube [230, 150, 240, 160]"}),
+                variant(**{ecot.MOVE_REASONING: "The red cube is below the gripper, so the arm "
+                                                "should move down."})):
+        assert flip_side(bad) is None, bad
+
+
+def test_a_side_flipped_example_is_labelled_up_to_its_side_word_and_not_on_its_boxes(tiny_data):
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import (GROUP_INDEX, IGNORE, Batcher, Encoder, flip_side,
+                                     flipped_labels, load_steps, side_token_ids)
+    tok = build_tokenizer(texts=[_FLIP_TRACE])
+    enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
+    assert enc.side_ids == side_token_ids(tok)
+    episodes, _ = load_steps(tiny_data)
+    step = episodes[0][0]
+    step.reasoning = flip_side(_FLIP_TRACE)
+    ids, labels, groups = enc.encode(step)
+    kept = flipped_labels(enc, ids, labels, groups)
+    right = tok.encode(" to the right of", add_special_tokens=False)
+    k = max(j for j, lab in enumerate(kept) if lab != IGNORE)
+    assert ids[k] in right and ids[k] in enc.side_ids[2:4]      # the last label: the side word
+    assert groups[k] == GROUP_INDEX[ecot.MOVE_REASONING]
+    assert all(lab == IGNORE for lab, g in zip(kept, groups) if g == GROUP_INDEX[ecot.VISIBLE])
+    assert all(a == b for a, b, g in zip(kept[:k], labels[:k], groups[:k])
+               if g != GROUP_INDEX[ecot.VISIBLE])                 # the rest as encoded
+    assert any(lab != IGNORE for lab, g in zip(kept, groups) if g == GROUP_INDEX[ecot.GRIPPER])
+    with pytest.raises(ValueError, match="no sideways side word"):
+        step.reasoning = ecot.format_trace([(ecot.MOVE_REASONING, "The red cube is below.")])
+        flipped_labels(enc, *enc.encode(step))
+    # In the sampler: about half the examples flipped, each labelled only up to its side word.
+    for ep in episodes:
+        for st in ep:
+            st.reasoning = _FLIP_TRACE
+    batcher = Batcher(episodes, enc, 32, seed=0, side_flip=0.5)
+    batch = batcher.sample()
+    texts = [tok.decode(batch["input_ids"][b][batch["attention_mask"][b] > 0]) for b in range(32)]
+    flips = [" to the right of" in t for t in texts]
+    assert 8 <= sum(flips) <= 24
+    for b, flip in enumerate(flips):
+        action_labelled = (batch["labels"][b] != IGNORE) & (
+            batch["groups"][b] == GROUP_INDEX[ecot.ACTION])
+        assert bool(action_labelled.any()) != flip
+    with pytest.raises(ValueError, match="a probability"):
+        Batcher(episodes, enc, 4, seed=0, side_flip=1.0)
+    with pytest.raises(ValueError, match="gripper-first"):
+        Batcher(episodes, Encoder(tok), 4, seed=0, side_flip=0.3)
+
+
 def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path, capsys):
     """--init-from: the new run's decoder starts as the checkpoint's (its tokenizer copied in);
     the vision tower is new; a decoder of another shape is refused, naming the flags."""

@@ -84,6 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "
                         "and cosines of its value, SCALE times the rows' mean norm, so a "
                         "pixel's order is linear in its embedding (0: off)")
+    p.add_argument("--side-flip", type=float, default=TrainConfig.side_flip, metavar="P",
+                   help="the share of examples whose written trace has the target's box mirrored "
+                        "about the gripper's column and the left/right side word swapped to "
+                        "match, trained up to that word: the side read off the two points, not "
+                        "the image (needs --order gripper-first; 0: off)")
     p.add_argument("--order", choices=tuple(ecot.ORDERS), default=TrainConfig.order,
                    help="the trace's order of reasoning steps: bridge (ECoT's), or gripper-first "
                         "(GRIPPER POSITION right after VISIBLE OBJECTS, before the reasoning about "

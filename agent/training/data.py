@@ -18,6 +18,12 @@ it, 0 for none; and its standardised TCP position and gripper opening (`state`).
 A "stale" example (probability `stale_prob`) pairs the current image and action with the trace
 of an earlier step of the same episode and labels only the action: what the Fast ECoT modes ask
 of the model (the action conditioned on reasoning from the previous step).
+
+A "side-flipped" example (probability `side_flip`, `flip_side`) mirrors the target's box in the
+written trace about the gripper's column and swaps MOVE REASONING's sideways side word to match;
+it is labelled up to that word only, and not on VISIBLE OBJECTS (whose box is no longer the
+image's): the side word then has to be read off the two points the trace has written, not off
+the image, the arm's place or the layout (session 20).
 """
 
 from __future__ import annotations
@@ -236,6 +242,14 @@ class Encoder:
             if not isinstance(tid, int) or tid == tokenizer.unk_token_id:
                 raise ValueError(f"the tokenizer has no single token for {tag!r}")
         self._cache: dict[str, list[int]] = {}
+        self._side_ids: tuple[int, ...] | None = None
+
+    @property
+    def side_ids(self) -> tuple[int, ...]:
+        """`side_token_ids` of this encoder's tokenizer."""
+        if self._side_ids is None:
+            self._side_ids = side_token_ids(self.tok)
+        return self._side_ids
 
     def _enc(self, text: str) -> list[int]:
         ids = self._cache.get(text)
@@ -317,7 +331,15 @@ class Batcher:
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
                  brightness: float = 0.0, targets: AuxTargets | None = None,
                  shift_labels: bool = False, proprio_dims: tuple[int, ...] = (),
-                 proprio_noise_m: float = 0.0):
+                 proprio_noise_m: float = 0.0, side_flip: float = 0.0):
+        if not 0.0 <= side_flip < 1.0:
+            raise ValueError(f"side_flip = {side_flip}: a probability in [0, 1) (0: off)")
+        if side_flip and list(encoder.order).index(ecot.MOVE_REASONING) < max(
+                list(encoder.order).index(t) for t in (ecot.VISIBLE, ecot.GRIPPER)):
+            raise ValueError("side_flip: the flipped side is read off VISIBLE OBJECTS and GRIPPER "
+                             "POSITION, which this order writes after MOVE REASONING; use "
+                             "order gripper-first")
+        self.side_flip = side_flip
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
@@ -360,7 +382,17 @@ class Batcher:
                                                 next(queue))
         elif self.shift_px or self.brightness:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
-        batch = collate(self.enc, items, augment, self.targets, self.proprio_dims)
+        flipped = [False] * len(items)
+        if self.side_flip:
+            if self.targets is not None and self.targets.box_classes:
+                raise ValueError("side_flip with the box or point heads: a flipped box is not "
+                                 "the image's (train the tower apart, --freeze-vision)")
+            for b, (draw, (step, src)) in enumerate(zip(self.rng.random(len(items)), items)):
+                trace = flip_side(step.reasoning) if src is None and draw < self.side_flip \
+                    else None
+                if trace is not None:
+                    items[b], flipped[b] = (replace(step, reasoning=trace), None), True
+        batch = collate(self.enc, items, augment, self.targets, self.proprio_dims, flipped)
         if self.proprio_dims and self.proprio_noise_m:
             import torch
             noise = self.rng.normal(0.0, self.proprio_noise_m, tuple(batch["proprio"].shape))
@@ -405,18 +437,84 @@ def shift_trace(reasoning: str, dx_px: float, dy_px: float) -> str:
                               for tag, text in ecot.parse_trace(reasoning).steps])
 
 
+SIDE_FLIP_MIN_PX = 4  # a flipped target is this far from the gripper's column at least (the
+                      # labels' 1.5 cm sideways threshold is ~2 px of the 256 px frame)
+_ARTICLES = ("a ", "an ", "the ")
+
+
+def flip_side(reasoning: str) -> str | None:
+    """The trace with its target's VISIBLE OBJECTS box mirrored about the column of the
+    gripper's first GRIPPER POSITION point and MOVE REASONING's sideways side swapped to match
+    ("to the left of" <-> "to the right of"; the left is the image's larger x): a trace whose
+    side word follows from the two points it has written, not from the image. The rest of the
+    text is kept. None where no flip is clean: MOVE REASONING names no sideways side, its target
+    is not listed exactly once by name (two red cubes), the box's centre is not on the named
+    side of the gripper's column by `SIDE_FLIP_MIN_PX`, or the mirrored box leaves the frame."""
+    trace = ecot.parse_trace(reasoning)
+    move = trace.get(ecot.MOVE_REASONING)
+    neg, pos = ecot.RELATION_PAIRS[1]
+    side = ecot.relation_words(move)[1]
+    points = ecot.parse_gripper(trace.get(ecot.GRIPPER))
+    if side is None or not points or " is " not in move:
+        return None
+    noun = move.split(" is ", 1)[0].strip()
+    noun = noun[4:] if noun.lower().startswith("the ") else noun
+    visible = trace.get(ecot.VISIBLE)
+    boxes = ecot.parse_boxes(visible)
+    bare = [next((n[len(a):] for a in _ARTICLES if n.lower().startswith(a)), n) for n, _ in boxes]
+    hits = [i for i, n in enumerate(bare) if n == noun]
+    if len(hits) != 1:
+        return None
+    x1, y1, x2, y2 = boxes[hits[0]][1]
+    gap = (x1 + x2) / 2 - points[0][0]
+    if abs(gap) < SIDE_FLIP_MIN_PX or (gap > 0) != (side == pos):
+        return None
+    shift = -int(round(2 * gap))
+    if not (0 <= x1 + shift and x2 + shift <= BOX_IMAGE_PX - 1):
+        return None
+    lists = iter(range(len(boxes)))
+    mirrored = [x1 + shift, y1, x2 + shift, y2]
+
+    def box(m):
+        return ("[" + ", ".join(str(v) for v in mirrored) + "]" if next(lists) == hits[0]
+                else m.group(0))
+    texts = {ecot.VISIBLE: _POINTS_RE.sub(box, visible),
+             ecot.MOVE_REASONING: move.replace(side, neg if side == pos else pos, 1)}
+    return ecot.format_trace([(tag, texts.get(tag, text)) for tag, text in trace.steps])
+
+
+def flipped_labels(enc: "Encoder", ids: list[int], labels: list[int],
+                   groups: list[int]) -> list[int]:
+    """A side-flipped example's labels (`flip_side`): none on VISIBLE OBJECTS (its mirrored
+    box is not the image's) nor after MOVE REASONING's sideways side word (the move and the
+    action follow the image's side); ValueError where the encoded trace has no such word."""
+    sideways = set(enc.side_ids[2:4])
+    move, visible = GROUP_INDEX[ecot.MOVE_REASONING], GROUP_INDEX[ecot.VISIBLE]
+    k = next((j for j, (t, g) in enumerate(zip(ids, groups)) if g == move and t in sideways),
+             None)
+    if k is None:
+        raise ValueError("a side-flipped trace whose MOVE REASONING has no sideways side word")
+    return [IGNORE if g == visible or j > k else lab
+            for j, (lab, g) in enumerate(zip(labels, groups))]
+
+
 POSITION_DIMS = OBSERVATION_STATE_DIMS[:3]  # observation.state's TCP x, y, z (m)
 
 
 def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None,
-            proprio_dims: tuple[int, ...] = ()):
+            proprio_dims: tuple[int, ...] = (), flipped: list[bool] | None = None):
     """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
     through `augment`, uint8 HxWx3 -> same, when given), per `targets` the patch_labels
     [B, grid**2] of each example's own image and its standardised state [B, len(state_dims)],
-    and with `proprio_dims` the model's raw proprioception input `proprio` [B, len(dims)]."""
+    and with `proprio_dims` the model's raw proprioception input `proprio` [B, len(dims)].
+    `flipped`: per item, whether its trace is side-flipped (`flipped_labels`)."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
+    for b, flip in enumerate(flipped or []):
+        if flip:
+            i, l, g = seqs[b]
+            seqs[b] = (i, flipped_labels(enc, i, l, g), g)
     n = max(len(s[0]) for s in seqs)
     pad = enc.tok.pad_token_id
     ids = torch.full((len(seqs), n), pad, dtype=torch.long)

@@ -85,6 +85,10 @@ class TrainConfig:
                                  # row too) the sines and cosines of its value, this many times
                                  # the rows' mean norm (0: off; session 14): "156 > 128" becomes
                                  # linear in the embeddings the side words are read from
+    side_flip: float = 0.0       # the share of examples whose trace has its target's box
+                                 # mirrored about the gripper's column and the sideways side
+                                 # word swapped to match, labelled up to that word (data.
+                                 # flip_side; gripper-first order; session 20)
     order: str = "bridge"        # the trace's order of reasoning steps (ecot.ORDERS), written to
                                  # the checkpoint's config.json for the reasoner to follow
 
@@ -179,7 +183,7 @@ class Trainer:
         self.enc = D.Encoder(tokenizer, ecot.ORDERS[cfg.order])
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
                                  cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness,
-                                 shift_labels=cfg.shift_labels)
+                                 shift_labels=cfg.shift_labels, side_flip=cfg.side_flip)
         self.val = renumber(val)
         heads = max(1, cfg.hidden // 64)
         proprio = {}
