@@ -547,6 +547,44 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
         free_running_error(ckpt, str(tiny_data), [0], first_steps=-1)
 
 
+def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):
+    """`flip_sides`: only the steps that flip are scored (not the episode with two red
+    cubes), each against its flipped trace: forced up to MOVE REASONING (the flipped side
+    written in), the sideways side is the flipped one on every step. The boxes must be given."""
+    from sim_twin.dataset import DatasetWriter, EpisodeData
+    from agent.training.cli import run
+    from agent.training.metrics import free_running_error
+    root = tmp_path / "flip"
+    two_cubes = _FLIP_TRACE.replace("a bowl [60, 100, 90, 130]", "a red cube [60, 100, 70, 110]")
+    w = DatasetWriter(root, "twin_demos", fps=5, width=64, height=48,
+                      tasks=["put the red cube in the bowl"])
+    for e in range(2):
+        n = 3
+        act = np.zeros((n, 7), np.float32)
+        w.write(EpisodeData(
+            task="twin-goal/t0", instruction="put the red cube in the bowl", seed=e,
+            images_jpeg=[_jpeg(np.zeros((48, 64, 3), np.uint8))] * n,
+            images_224_jpeg=[_jpeg(np.zeros((224, 224, 3), np.uint8))] * n,
+            state=np.zeros((n, 7), np.float32), action=act, action_executed=act,
+            reasoning=[_FLIP_TRACE if e == 0 else two_cubes] * n, phase=["approach"] * n,
+            image_stats={},
+            extra={"suite": "twin-goal"}))
+    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first")) == 0
+    ckpt = str(tmp_path / "m" / "export")
+    given = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
+                               force_upto=ecot.MOVE_REASONING, flip_sides=True)
+    assert given["n"] == 3 and given["side_acc"]["y"] == 1.0
+    plain = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
+                               force_upto=ecot.MOVE_REASONING)
+    assert plain["n"] == 6 and plain["side_acc"]["y"] == 1.0  # each against its own trace
+    with pytest.raises(ValueError, match="no step"):
+        free_running_error(ckpt, str(root), [1], force_upto=ecot.SUBTASK, flip_sides=True)
+    with pytest.raises(ValueError, match="must be given"):
+        free_running_error(ckpt, str(root), [0], force_upto=ecot.VISIBLE, flip_sides=True)
+    with pytest.raises(ValueError, match="must be given"):
+        free_running_error(ckpt, str(root), [0], flip_sides=True)
+
+
 def test_same_way_scores_only_the_axes_a_label_moves_along():
     from agent.training.metrics import same_way
     moves = [(np.array([0.01, -0.02, 0.0]), np.array([0.02, 0.01, 0.001])),  # x right, y wrong

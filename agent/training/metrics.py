@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 
 import numpy as np
 
@@ -66,7 +67,7 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None,
-                       first_steps: int = 0) -> dict:
+                       first_steps: int = 0, flip_sides: bool = False) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -79,7 +80,12 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     (a tag) teacher-forces the demonstration's trace up to and including that tag's text and
     lets the model write the rest: which reasoning step the action's error comes from.
     `first_steps` > 0 scores only each episode's first that many steps (then `max_steps` of
-    those): the ready pose's neighbourhood, where a closed loop's first moves are decided."""
+    those): the ready pose's neighbourhood, where a closed loop's first moves are decided.
+    `flip_sides` scores only the steps whose trace `data.flip_side` flips, each against its
+    flipped trace (the target's box mirrored about the gripper's column, the sideways word
+    swapped); with `force_upto` past the boxes and the point, side_acc's y is then the share
+    whose side word follows the numbers written rather than the image (the action is the
+    image's and is not meaningful against the flipped trace's side)."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -97,8 +103,17 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     if force_upto is not None and force_upto not in ecot.TAGS[:-1]:
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")
+    if flip_sides and (force_upto is None or enc.order.index(force_upto) < max(
+            enc.order.index(t) for t in (ecot.VISIBLE, ecot.GRIPPER))):
+        raise ValueError("flip_sides: the flipped box and the gripper's point must be given; "
+                         "force the trace up to a tag after both (e.g. 'SUBTASK:' in the "
+                         "gripper-first order)")
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in (ep[:first_steps] if first_steps else ep)]
+    if flip_sides:
+        steps = [replace(s, reasoning=f) for s in steps if (f := D.flip_side(s.reasoning))]
+        if not steps:
+            raise ValueError(f"flip_sides: no step of {data_dir} {indices} flips cleanly")
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
     err, grip, subtask, box, missing = [], [], [], [], 0
     moves: list[tuple[np.ndarray, np.ndarray]] = []  # (predicted, labelled) translation, m
@@ -201,15 +216,25 @@ def main(argv=None) -> int:
     p.add_argument("--first-steps", type=int, default=0, metavar="N",
                    help="with --free: score only each episode's first N steps (near the ready "
                         "pose, a closed loop's first moves)")
+    p.add_argument("--flip-sides", action="store_true",
+                   help="with --free and --force-upto past the boxes and the gripper's point: "
+                        "score side-flipped traces (the target's box mirrored about the "
+                        "gripper's column), whether the side word follows the written numbers")
     args = p.parse_args(argv)
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
     idx = episode_indices(args.data, args.episodes)
+    if args.flip_sides and not args.free:
+        p.error("--flip-sides scores the free-running check: add --free and --force-upto")
     if args.free:
-        print(json.dumps(free_running_error(args.checkpoint, args.data, idx, args.max_steps or 48,
-                                            force_upto=args.force_upto,
-                                            first_steps=args.first_steps)))
+        try:
+            print(json.dumps(free_running_error(args.checkpoint, args.data, idx,
+                                                args.max_steps or 48, force_upto=args.force_upto,
+                                                first_steps=args.first_steps,
+                                                flip_sides=args.flip_sides)))
+        except ValueError as e:
+            p.error(str(e))
     else:
         print(json.dumps(action_error(args.checkpoint, args.data, idx, args.max_steps or 256)))
     return 0
