@@ -307,6 +307,12 @@ def test_a_side_flipped_example_is_labelled_up_to_its_side_word_and_not_on_its_b
         Batcher(episodes, Encoder(tok), 4, seed=0, side_flip=0.3)
 
 
+def test_the_trainer_refuses_side_flips_it_cannot_train(tiny_data, tmp_path, capsys):
+    _refused(capsys, _args(tiny_data, tmp_path / "a", steps=1, side_flip=0.5), "gripper-first")
+    _refused(capsys, _args(tiny_data, tmp_path / "b", steps=1, side_flip=0.5,
+                           order="gripper-first", box_weight=0.5), "side_flip with the box")
+
+
 def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path, capsys):
     """--init-from: the new run's decoder starts as the checkpoint's (its tokenizer copied in);
     the vision tower is new; a decoder of another shape is refused, naming the flags."""

@@ -384,9 +384,6 @@ class Batcher:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
         flipped = [False] * len(items)
         if self.side_flip:
-            if self.targets is not None and self.targets.box_classes:
-                raise ValueError("side_flip with the box or point heads: a flipped box is not "
-                                 "the image's (train the tower apart, --freeze-vision)")
             for b, (draw, (step, src)) in enumerate(zip(self.rng.random(len(items)), items)):
                 trace = flip_side(step.reasoning) if src is None and draw < self.side_flip \
                     else None
@@ -488,7 +485,7 @@ def flipped_labels(enc: "Encoder", ids: list[int], labels: list[int],
     """A side-flipped example's labels (`flip_side`): none on VISIBLE OBJECTS (its mirrored
     box is not the image's) nor after MOVE REASONING's sideways side word (the move and the
     action follow the image's side); ValueError where the encoded trace has no such word."""
-    sideways = set(enc.side_ids[2:4])
+    sideways = set(enc.side_ids[2:4])  # the pairs are per axis x, y, z: y's two words
     move, visible = GROUP_INDEX[ecot.MOVE_REASONING], GROUP_INDEX[ecot.VISIBLE]
     k = next((j for j, (t, g) in enumerate(zip(ids, groups)) if g == move and t in sideways),
              None)

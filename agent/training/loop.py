@@ -215,6 +215,9 @@ class Trainer:
         if cfg.freeze_vision and any_aux:
             raise ValueError("freeze_vision: the auxiliary heads train the vision tower, which "
                              "stays fixed; set --box-weight, --point-weight, --state-weight to 0")
+        if cfg.side_flip and (cfg.box_weight > 0 or cfg.point_weight > 0):
+            raise ValueError("side_flip with the box or point heads: a flipped box is not the "
+                             "image's; train the tower apart (--freeze-vision)")
         if any_aux:
             self._init_aux(train)
         self.init_parts: list[str] = []
