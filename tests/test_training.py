@@ -307,10 +307,84 @@ def test_a_side_flipped_example_is_labelled_up_to_its_side_word_and_not_on_its_b
         Batcher(episodes, Encoder(tok), 4, seed=0, side_flip=0.3)
 
 
+def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side():
+    """`full`: the gripper's next points mirrored about its first, left and right swapped in
+    the move MOVE REASONING ends with and in MOVE; mirrored back it is the label again. A point
+    mirrored off the frame is no clean flip. The action's y is mirrored in metres."""
+    from agent.reasoner.actions import ActionStats
+    from agent.training.data import _normalize, flip_side, mirror_y, y_mirror_offset
+    flipped = ecot.parse_trace(flip_side(_FLIP_TRACE, full=True))
+    assert ecot.parse_gripper(flipped.get(ecot.GRIPPER)) == [
+        (120, 90), (119, 95), (118, 100), (117, 105), (116, 110)]
+    assert flipped.get(ecot.MOVE_REASONING) == (
+        "The red cube is in front of, to the right of and below the gripper, so the arm should "
+        "move right down.")
+    assert flipped.get(ecot.MOVE) == "move right down"
+    assert ecot.parse_trace(flip_side(_FLIP_TRACE)).get(ecot.GRIPPER) == \
+        ecot.parse_trace(_FLIP_TRACE).get(ecot.GRIPPER)        # the plain flip keeps the path
+    assert flip_side(flip_side(_FLIP_TRACE, full=True), full=True) == _FLIP_TRACE
+    far = _FLIP_TRACE.replace("[120, 90, 121, 95,", "[120, 90, 250, 95,")
+    assert flip_side(far) is not None and flip_side(far, full=True) is None
+    stats = {"q01": [-0.02, -0.03, -0.02, -0.1, -0.1, -0.1, 0.0],
+             "q99": [0.02, 0.01, 0.02, 0.1, 0.1, 0.1, 1.0], "mask": [True] * 6 + [False]}
+    un = ActionStats(np.array(stats["q01"]), np.array(stats["q99"]),
+                     np.array(stats["mask"])).unnormalize
+    for y_m in (-0.025, -0.004, 0.0, 0.008):
+        a = _normalize(np.array([0.01, y_m, -0.01, 0, 0, 0, 1], np.float32), stats)
+        m = mirror_y(a, y_mirror_offset(stats))
+        assert np.allclose(un(m)[1], -y_m if -y_m <= 0.01 else 0.01, atol=1e-6)  # clipped at q99
+        assert np.array_equal(np.delete(m, 1), np.delete(a, 1))
+
+
+def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data):
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import (GROUP_INDEX, IGNORE, Batcher, Encoder, flip_side,
+                                     flipped_labels, load_steps, y_mirror_offset)
+    tok = build_tokenizer(texts=[_FLIP_TRACE, flip_side(_FLIP_TRACE, full=True)])
+    enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
+    episodes, stats = load_steps(tiny_data)
+    step = episodes[0][0]
+    step.reasoning = flip_side(_FLIP_TRACE, full=True)
+    ids, labels, groups = enc.encode(step)
+    kept = flipped_labels(enc, ids, labels, groups, full_trace=step.reasoning)
+    dropped = [j for j, (a, b) in enumerate(zip(kept, labels)) if a != b]
+    assert tok.decode([ids[j] for j in dropped]).replace(" ", "") == "90,150,100,160"
+    assert all(groups[j] == GROUP_INDEX[ecot.VISIBLE] for j in dropped)
+    assert sum(kept[j] != IGNORE for j in range(len(ids))
+               if groups[j] == GROUP_INDEX[ecot.ACTION]) == 8  # 7 action ids and EOS
+    # In the sampler: the flipped examples' actions mirrored on y, labelled in full.
+    for ep in episodes:
+        for st in ep:
+            st.reasoning = _FLIP_TRACE
+            st.action_norm = np.array([0.1, 0.5, -0.2, 0, 0, 0, 1], np.float32)
+    act = next(iter(stats.values()))["action"]
+    batcher = Batcher(episodes, enc, 32, seed=0, side_flip=0.5, side_flip_full=True,
+                      action_stats=act)
+    batch = batcher.sample()
+    flips = 0
+    for b in range(32):
+        text = tok.decode(batch["input_ids"][b][batch["attention_mask"][b] > 0])
+        flip = "move right down" in text
+        assert flip == ("[120, 90, 119, 95" in text)
+        flips += flip
+        action = batch["groups"][b] == GROUP_INDEX[ecot.ACTION]
+        assert int((action & (batch["labels"][b] != IGNORE)).sum()) == 8
+        x, y, z = enc.actions.decode(batch["input_ids"][b][action][:3].tolist())
+        assert abs(x - 0.1) < 0.01 and abs(z + 0.2) < 0.01
+        assert abs(y - (-0.5 - y_mirror_offset(act) if flip else 0.5)) < 0.01
+    assert 8 <= flips <= 24
+    with pytest.raises(ValueError, match="set side_flip > 0"):
+        Batcher(episodes, enc, 4, seed=0, side_flip_full=True, action_stats=act)
+    with pytest.raises(ValueError, match="action_stats"):
+        Batcher(episodes, enc, 4, seed=0, side_flip=0.5, side_flip_full=True)
+
+
 def test_the_trainer_refuses_side_flips_it_cannot_train(tiny_data, tmp_path, capsys):
     _refused(capsys, _args(tiny_data, tmp_path / "a", steps=1, side_flip=0.5), "gripper-first")
     _refused(capsys, _args(tiny_data, tmp_path / "b", steps=1, side_flip=0.5,
                            order="gripper-first", box_weight=0.5), "side_flip with the box")
+    _refused(capsys, _args(tiny_data, tmp_path / "c", steps=1, order="gripper-first",
+                           side_flip_full=True), "set side_flip > 0")
 
 
 def test_init_from_takes_the_decoder_and_tokenizer(tiny_data, tmp_path, capsys):
@@ -575,11 +649,17 @@ def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped
             reasoning=[_FLIP_TRACE if e == 0 else two_cubes] * n, phase=["approach"] * n,
             image_stats={},
             extra={"suite": "twin-goal"}))
-    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first")) == 0
+    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", side_flip=0.5,
+                     side_flip_full=True)) == 0
     ckpt = str(tmp_path / "m" / "export")
     given = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
                                force_upto=ecot.MOVE_REASONING, flip_sides=True)
     assert given["n"] == 3 and given["side_acc"]["y"] == 1.0
+    full = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
+                              force_upto=ecot.MOVE_REASONING, flip_sides=True, flip_full=True)
+    assert full["n"] == 3 and full["side_acc"]["y"] == 1.0
+    with pytest.raises(ValueError, match="set both"):
+        free_running_error(ckpt, str(root), [0], force_upto=ecot.SUBTASK, flip_full=True)
     plain = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
                                force_upto=ecot.MOVE_REASONING)
     assert plain["n"] == 6 and plain["side_acc"]["y"] == 1.0  # each against its own trace

@@ -89,6 +89,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "about the gripper's column and the left/right side word swapped to "
                         "match, trained up to that word: the side read off the two points, not "
                         "the image (needs --order gripper-first; 0: off)")
+    p.add_argument("--side-flip-full", action="store_true",
+                   help="with --side-flip: mirror the rest of the flipped examples' sideways "
+                        "world too (the gripper's next points, left/right in the move, the "
+                        "action's y) and train all of their trace but the mirrored box")
     p.add_argument("--order", choices=tuple(ecot.ORDERS), default=TrainConfig.order,
                    help="the trace's order of reasoning steps: bridge (ECoT's), or gripper-first "
                         "(GRIPPER POSITION right after VISIBLE OBJECTS, before the reasoning about "

@@ -23,7 +23,10 @@ A "side-flipped" example (probability `side_flip`, `flip_side`) mirrors the targ
 written trace about the gripper's column and swaps MOVE REASONING's sideways side word to match;
 it is labelled up to that word only, and not on VISIBLE OBJECTS (whose box is no longer the
 image's): the side word then has to be read off the two points the trace has written, not off
-the image, the arm's place or the layout (session 20).
+the image, the arm's place or the layout (session 20). A "fully" flipped one (`side_flip_full`,
+session 21) mirrors the rest of the sideways world with it: the gripper's next points about its
+first one, left and right in the move that MOVE REASONING and MOVE name, and the action's y
+(`mirror_y`). It is labelled everywhere but on the mirrored box's four numbers.
 """
 
 from __future__ import annotations
@@ -257,6 +260,15 @@ class Encoder:
             ids = self._cache[text] = self.tok.encode(text, add_special_tokens=False)
         return ids
 
+    def token_indices(self, text: str, start: int, end: int) -> list[int]:
+        """The indices, in `_enc(" " + text)` (a tag's content as encoded), of the tokens that
+        overlap `text[start:end]`."""
+        enc = self.tok(" " + text, add_special_tokens=False, return_offsets_mapping=True)
+        if enc["input_ids"] != self._enc(" " + text):
+            raise ValueError(f"the tokenizer's offsets do not match its encoding of {text!r}")
+        return [j for j, (a, b) in enumerate(enc["offset_mapping"])
+                if a < end + 1 and b > start + 1]
+
     def trace_ids(self, reasoning: str) -> list[tuple[str, list[int]]]:
         """The trace's steps in this encoder's order (whatever order the label wrote them in)."""
         texts = dict(ecot.parse_trace(reasoning).steps)
@@ -331,15 +343,22 @@ class Batcher:
                  seed: int, stale_prob: float = 0.0, max_lag: int = 2, shift_px: int = 0,
                  brightness: float = 0.0, targets: AuxTargets | None = None,
                  shift_labels: bool = False, proprio_dims: tuple[int, ...] = (),
-                 proprio_noise_m: float = 0.0, side_flip: float = 0.0):
+                 proprio_noise_m: float = 0.0, side_flip: float = 0.0,
+                 side_flip_full: bool = False, action_stats: dict | None = None):
         if not 0.0 <= side_flip < 1.0:
             raise ValueError(f"side_flip = {side_flip}: a probability in [0, 1) (0: off)")
+        if side_flip_full and not side_flip:
+            raise ValueError("side_flip_full mirrors the side-flipped examples: set side_flip > 0")
+        if side_flip_full and action_stats is None:
+            raise ValueError("side_flip_full mirrors the action's y: pass the dataset's action "
+                             "statistics (action_stats)")
         if side_flip and list(encoder.order).index(ecot.MOVE_REASONING) < max(
                 list(encoder.order).index(t) for t in (ecot.VISIBLE, ecot.GRIPPER)):
             raise ValueError("side_flip: the flipped side is read off VISIBLE OBJECTS and GRIPPER "
                              "POSITION, which this order writes after MOVE REASONING; use "
                              "order gripper-first")
-        self.side_flip = side_flip
+        self.side_flip, self.side_flip_full = side_flip, side_flip_full
+        self.y_offset = y_mirror_offset(action_stats) if side_flip_full else 0.0
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
@@ -384,12 +403,17 @@ class Batcher:
             augment = lambda img: augment_image(img, self.rng, self.shift_px, self.brightness)
         flipped = [False] * len(items)
         if self.side_flip:
+            full = self.side_flip_full
             for b, (draw, (step, src)) in enumerate(zip(self.rng.random(len(items)), items)):
-                trace = flip_side(step.reasoning) if src is None and draw < self.side_flip \
+                trace = flip_side(step.reasoning, full) if src is None and draw < self.side_flip \
                     else None
                 if trace is not None:
-                    items[b], flipped[b] = (replace(step, reasoning=trace), None), True
-        batch = collate(self.enc, items, augment, self.targets, self.proprio_dims, flipped)
+                    action = mirror_y(step.action_norm, self.y_offset) if full else \
+                        step.action_norm
+                    items[b] = (replace(step, reasoning=trace, action_norm=action), None)
+                    flipped[b] = True
+        batch = collate(self.enc, items, augment, self.targets, self.proprio_dims, flipped,
+                        self.side_flip_full)
         if self.proprio_dims and self.proprio_noise_m:
             import torch
             noise = self.rng.normal(0.0, self.proprio_noise_m, tuple(batch["proprio"].shape))
@@ -439,54 +463,116 @@ SIDE_FLIP_MIN_PX = 4  # a flipped target is this far from the gripper's column a
 _ARTICLES = ("a ", "an ", "the ")
 
 
-def flip_side(reasoning: str) -> str | None:
+def _target_box(trace: "ecot.Trace") -> tuple[int, str] | None:
+    """(index in VISIBLE OBJECTS, sideways side named) of the object MOVE REASONING names the
+    sideways side of, or None: no side named, no "X is ..." sentence, or X not listed exactly
+    once by name."""
+    move = trace.get(ecot.MOVE_REASONING)
+    side = ecot.relation_words(move)[1]
+    if side is None or " is " not in move:
+        return None
+    noun = move.split(" is ", 1)[0].strip()
+    noun = noun[4:] if noun.lower().startswith("the ") else noun
+    boxes = ecot.parse_boxes(trace.get(ecot.VISIBLE))
+    bare = [next((n[len(a):] for a in _ARTICLES if n.lower().startswith(a)), n) for n, _ in boxes]
+    hits = [i for i, n in enumerate(bare) if n == noun]
+    return (hits[0], side) if len(hits) == 1 else None
+
+
+_LEFT_RIGHT = re.compile(r"\b(left|right)\b")
+
+
+def _swap_left_right(text: str) -> str:
+    return _LEFT_RIGHT.sub(lambda m: "right" if m.group(1) == "left" else "left", text)
+
+
+def flip_side(reasoning: str, full: bool = False) -> str | None:
     """The trace with its target's VISIBLE OBJECTS box mirrored about the column of the
     gripper's first GRIPPER POSITION point and MOVE REASONING's sideways side swapped to match
     ("to the left of" <-> "to the right of"; the left is the image's larger x): a trace whose
     side word follows from the two points it has written, not from the image. The rest of the
-    text is kept. None where no flip is clean: MOVE REASONING names no sideways side, its target
-    is not listed exactly once by name (two red cubes), the box's centre is not on the named
-    side of the gripper's column by `SIDE_FLIP_MIN_PX`, or the mirrored box leaves the frame."""
+    text is kept; with `full`, the rest of the sideways world is mirrored too: the gripper's
+    next points about its first one, and left <-> right in the move MOVE REASONING ends with and
+    in MOVE (`mirror_y` mirrors the action to match). None where no flip is clean: MOVE
+    REASONING names no sideways side, its target is not listed exactly once by name (two red
+    cubes), the box's centre is not on the named side of the gripper's column by
+    `SIDE_FLIP_MIN_PX`, or the mirrored box (with `full`, a mirrored point) leaves the frame."""
     trace = ecot.parse_trace(reasoning)
-    move = trace.get(ecot.MOVE_REASONING)
-    neg, pos = ecot.RELATION_PAIRS[1]
-    side = ecot.relation_words(move)[1]
     points = ecot.parse_gripper(trace.get(ecot.GRIPPER))
-    if side is None or not points or " is " not in move:
+    target = _target_box(trace)
+    if target is None or not points:
         return None
-    noun = move.split(" is ", 1)[0].strip()
-    noun = noun[4:] if noun.lower().startswith("the ") else noun
-    visible = trace.get(ecot.VISIBLE)
-    boxes = ecot.parse_boxes(visible)
-    bare = [next((n[len(a):] for a in _ARTICLES if n.lower().startswith(a)), n) for n, _ in boxes]
-    hits = [i for i, n in enumerate(bare) if n == noun]
-    if len(hits) != 1:
-        return None
-    x1, y1, x2, y2 = boxes[hits[0]][1]
+    index, side = target
+    neg, pos = ecot.RELATION_PAIRS[1]
+    visible, move = trace.get(ecot.VISIBLE), trace.get(ecot.MOVE_REASONING)
+    x1, y1, x2, y2 = ecot.parse_boxes(visible)[index][1]
     gap = (x1 + x2) / 2 - points[0][0]
     if abs(gap) < SIDE_FLIP_MIN_PX or (gap > 0) != (side == pos):
         return None
     shift = -int(round(2 * gap))
     if not (0 <= x1 + shift and x2 + shift <= BOX_IMAGE_PX - 1):
         return None
-    lists = iter(range(len(boxes)))
+    lists = iter(range(len(ecot.parse_boxes(visible))))
     mirrored = [x1 + shift, y1, x2 + shift, y2]
 
     def box(m):
-        return ("[" + ", ".join(str(v) for v in mirrored) + "]" if next(lists) == hits[0]
+        return ("[" + ", ".join(str(v) for v in mirrored) + "]" if next(lists) == index
                 else m.group(0))
+    head, so, tail = move.partition(", so ")
+    other = neg if side == pos else pos
     texts = {ecot.VISIBLE: _POINTS_RE.sub(box, visible),
-             ecot.MOVE_REASONING: move.replace(side, neg if side == pos else pos, 1)}
+             ecot.MOVE_REASONING: head.replace(side, other, 1) + so +
+             (_swap_left_right(tail) if full else tail)}
+    if full:
+        x0 = points[0][0]
+        path = [(2 * x0 - x if k else x, y) for k, (x, y) in enumerate(points)]
+        if not all(0 <= x <= BOX_IMAGE_PX - 1 for x, _ in path):
+            return None
+        texts[ecot.GRIPPER] = "[" + ", ".join(str(v) for p in path for v in p) + "]"
+        texts[ecot.MOVE] = _swap_left_right(trace.get(ecot.MOVE))
     return ecot.format_trace([(tag, texts.get(tag, text)) for tag, text in trace.steps])
 
 
-def flipped_labels(enc: "Encoder", ids: list[int], labels: list[int],
-                   groups: list[int]) -> list[int]:
+def y_mirror_offset(action_stats: dict) -> float:
+    """For `mirror_y`: 2 (q99 + q01) / (q99 - q01) of the action's y (0 where the bounds are
+    symmetric), so that -y in metres is -y_norm - offset in OpenVLA's normalisation; 0 where
+    the statistics leave y unnormalised."""
+    q01, q99 = float(action_stats["q01"][1]), float(action_stats["q99"][1])
+    if not bool(action_stats.get("mask", [True] * 2)[1]):
+        return 0.0
+    return 2 * (q99 + q01) / max(q99 - q01, 1e-8)
+
+
+def mirror_y(action_norm: np.ndarray, offset: float) -> np.ndarray:
+    """The normalised action with its y (base frame, sideways) move mirrored: -y in metres,
+    clipped to the bins' [-1, 1] (`y_mirror_offset`'s offset). The rest is kept: the twin's
+    no-turn demonstrations hardly roll or yaw, so their mirror is left out."""
+    out = np.array(action_norm, np.float32, copy=True)
+    out[1] = np.clip(-out[1] - offset, -1.0, 1.0)
+    return out
+
+
+def flipped_labels(enc: "Encoder", ids: list[int], labels: list[int], groups: list[int],
+                   full_trace: str | None = None) -> list[int]:
     """A side-flipped example's labels (`flip_side`): none on VISIBLE OBJECTS (its mirrored
     box is not the image's) nor after MOVE REASONING's sideways side word (the move and the
-    action follow the image's side); ValueError where the encoded trace has no such word."""
+    action follow the image's side); ValueError where the encoded trace has no such word.
+    `full_trace` (the trace of a `flip_side(..., full=True)`, whose move and action follow the
+    flipped side): every label but those on the mirrored box's four numbers is kept."""
+    visible = GROUP_INDEX[ecot.VISIBLE]
+    if full_trace is not None:
+        trace = ecot.parse_trace(full_trace)
+        target = _target_box(trace)
+        if target is None:
+            raise ValueError("a fully side-flipped trace whose MOVE REASONING names no "
+                             "sideways side of an object listed once")
+        text = trace.get(ecot.VISIBLE)
+        match = list(_POINTS_RE.finditer(text))[target[0]]
+        masked = set(enc.token_indices(text, match.start(1), match.end(1)))
+        k = ids.index(enc.tag_id[ecot.VISIBLE]) + 1  # VISIBLE OBJECTS' text starts here
+        return [IGNORE if j - k in masked else lab for j, lab in enumerate(labels)]
     sideways = set(enc.side_ids[2:4])  # the pairs are per axis x, y, z: y's two words
-    move, visible = GROUP_INDEX[ecot.MOVE_REASONING], GROUP_INDEX[ecot.VISIBLE]
+    move = GROUP_INDEX[ecot.MOVE_REASONING]
     k = next((j for j, (t, g) in enumerate(zip(ids, groups)) if g == move and t in sideways),
              None)
     if k is None:
@@ -499,19 +585,22 @@ POSITION_DIMS = OBSERVATION_STATE_DIMS[:3]  # observation.state's TCP x, y, z (m
 
 
 def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None,
-            proprio_dims: tuple[int, ...] = (), flipped: list[bool] | None = None):
+            proprio_dims: tuple[int, ...] = (), flipped: list[bool] | None = None,
+            flip_full: bool = False):
     """Right-padded tensors: input_ids, attention_mask, labels, groups, pixel_values (each image
     through `augment`, uint8 HxWx3 -> same, when given), per `targets` the patch_labels
     [B, grid**2] of each example's own image and its standardised state [B, len(state_dims)],
     and with `proprio_dims` the model's raw proprioception input `proprio` [B, len(dims)].
-    `flipped`: per item, whether its trace is side-flipped (`flipped_labels`)."""
+    `flipped`: per item, whether its trace is side-flipped (`flipped_labels`); `flip_full`:
+    those are `flip_side(..., full=True)` traces."""
     import torch
     from agent.reasoner.models.twin import preprocess
     seqs = [enc.encode(step, src) for step, src in items]
     for b, flip in enumerate(flipped or []):
         if flip:
             i, l, g = seqs[b]
-            seqs[b] = (i, flipped_labels(enc, i, l, g), g)
+            full = items[b][0].reasoning if flip_full else None
+            seqs[b] = (i, flipped_labels(enc, i, l, g, full), g)
     n = max(len(s[0]) for s in seqs)
     pad = enc.tok.pad_token_id
     ids = torch.full((len(seqs), n), pad, dtype=torch.long)

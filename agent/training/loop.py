@@ -89,6 +89,9 @@ class TrainConfig:
                                  # mirrored about the gripper's column and the sideways side
                                  # word swapped to match, labelled up to that word (data.
                                  # flip_side; gripper-first order; session 20)
+    side_flip_full: bool = False  # with side_flip: mirror the flipped examples' sideways world
+                                 # too (the gripper's next points, the move's left/right, the
+                                 # action's y) and label all but the mirrored box (session 21)
     order: str = "bridge"        # the trace's order of reasoning steps (ecot.ORDERS), written to
                                  # the checkpoint's config.json for the reasoner to follow
 
@@ -183,7 +186,9 @@ class Trainer:
         self.enc = D.Encoder(tokenizer, ecot.ORDERS[cfg.order])
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
                                  cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness,
-                                 shift_labels=cfg.shift_labels, side_flip=cfg.side_flip)
+                                 shift_labels=cfg.shift_labels, side_flip=cfg.side_flip,
+                                 side_flip_full=cfg.side_flip_full,
+                                 action_stats=next(iter(stats.values()))["action"])
         self.val = renumber(val)
         heads = max(1, cfg.hidden // 64)
         proprio = {}

@@ -67,7 +67,8 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None,
-                       first_steps: int = 0, flip_sides: bool = False) -> dict:
+                       first_steps: int = 0, flip_sides: bool = False,
+                       flip_full: bool = False) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -85,7 +86,9 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     flipped trace (the target's box mirrored about the gripper's column, the sideways word
     swapped); with `force_upto` past the boxes and the point, side_acc's y is then the share
     whose side word follows the numbers written rather than the image (the action is the
-    image's and is not meaningful against the flipped trace's side)."""
+    image's and is not meaningful against the flipped trace's side). `flip_full`: the traces
+    are `flip_side(..., full=True)`'s, the gripper's next points mirrored too (what
+    `--side-flip-full` trains on); same_way still scores against the recorded action."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -93,6 +96,8 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
+    if flip_full and not flip_sides:
+        raise ValueError("flip_full: the full flips are a kind of flip_sides; set both")
     if first_steps < 0:
         raise ValueError(f"first_steps: {first_steps} < 0 (0 scores every step)")
     model = TwinPolicy.load(ckpt_dir).eval()
@@ -111,7 +116,8 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in (ep[:first_steps] if first_steps else ep)]
     if flip_sides:
-        steps = [replace(s, reasoning=f) for s in steps if (f := D.flip_side(s.reasoning))]
+        steps = [replace(s, reasoning=f) for s in steps
+                 if (f := D.flip_side(s.reasoning, flip_full))]
         if not steps:
             raise ValueError(f"flip_sides: no step of {data_dir} {indices} flips cleanly")
     steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
@@ -220,6 +226,9 @@ def main(argv=None) -> int:
                    help="with --free and --force-upto past the boxes and the gripper's point: "
                         "score side-flipped traces (the target's box mirrored about the "
                         "gripper's column), whether the side word follows the written numbers")
+    p.add_argument("--flip-full", action="store_true",
+                   help="with --flip-sides: the gripper's next points mirrored too, as "
+                        "--side-flip-full trains")
     args = p.parse_args(argv)
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
@@ -227,12 +236,15 @@ def main(argv=None) -> int:
     idx = episode_indices(args.data, args.episodes)
     if args.flip_sides and not args.free:
         p.error("--flip-sides scores the free-running check: add --free and --force-upto")
+    if args.flip_full and not args.flip_sides:
+        p.error("--flip-full is a kind of --flip-sides: add --flip-sides")
     if args.free:
         try:
             print(json.dumps(free_running_error(args.checkpoint, args.data, idx,
                                                 args.max_steps or 48, force_upto=args.force_upto,
                                                 first_steps=args.first_steps,
-                                                flip_sides=args.flip_sides)))
+                                                flip_sides=args.flip_sides,
+                                                flip_full=args.flip_full)))
         except ValueError as e:
             p.error(str(e))
     else:
