@@ -505,14 +505,15 @@ def flip_side(reasoning: str, full: bool = False) -> str | None:
     index, side = target
     neg, pos = ecot.RELATION_PAIRS[1]
     visible, move = trace.get(ecot.VISIBLE), trace.get(ecot.MOVE_REASONING)
-    x1, y1, x2, y2 = ecot.parse_boxes(visible)[index][1]
+    boxes = ecot.parse_boxes(visible)
+    x1, y1, x2, y2 = boxes[index][1]
     gap = (x1 + x2) / 2 - points[0][0]
     if abs(gap) < SIDE_FLIP_MIN_PX or (gap > 0) != (side == pos):
         return None
     shift = -int(round(2 * gap))
     if not (0 <= x1 + shift and x2 + shift <= BOX_IMAGE_PX - 1):
         return None
-    lists = iter(range(len(ecot.parse_boxes(visible))))
+    lists = iter(range(len(boxes)))
     mirrored = [x1 + shift, y1, x2 + shift, y2]
 
     def box(m):
