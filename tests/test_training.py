@@ -312,7 +312,7 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
     the move MOVE REASONING ends with and in MOVE; mirrored back it is the label again. A point
     mirrored off the frame is no clean flip. The action's y is mirrored in metres."""
     from agent.reasoner.actions import ActionStats
-    from agent.training.data import _normalize, flip_side, mirror_y, y_mirror_offset
+    from agent.training.data import _normalize, flip_side, mirror_y
     flipped = ecot.parse_trace(flip_side(_FLIP_TRACE, full=True))
     assert ecot.parse_gripper(flipped.get(ecot.GRIPPER)) == [
         (120, 90), (119, 95), (118, 100), (117, 105), (116, 110)]
@@ -331,7 +331,7 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
                      np.array(stats["mask"])).unnormalize
     for y_m in (-0.025, -0.004, 0.0, 0.008):
         a = _normalize(np.array([0.01, y_m, -0.01, 0, 0, 0, 1], np.float32), stats)
-        m = mirror_y(a, y_mirror_offset(stats))
+        m = mirror_y(a, stats)
         assert np.allclose(un(m)[1], -y_m if -y_m <= 0.01 else 0.01, atol=1e-6)  # clipped at q99
         assert np.array_equal(np.delete(m, 1), np.delete(a, 1))
 
@@ -339,7 +339,7 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
 def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data):
     from agent.reasoner.tokenizer import build_tokenizer
     from agent.training.data import (GROUP_INDEX, IGNORE, Batcher, Encoder, flip_side,
-                                     flipped_labels, load_steps, y_mirror_offset)
+                                     flipped_labels, load_steps, mirror_y)
     tok = build_tokenizer(texts=[_FLIP_TRACE, flip_side(_FLIP_TRACE, full=True)])
     enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
     episodes, stats = load_steps(tiny_data)
@@ -356,7 +356,7 @@ def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data)
     for ep in episodes:
         for st in ep:
             st.reasoning = _FLIP_TRACE
-            st.action_norm = np.array([0.1, 0.5, -0.2, 0, 0, 0, 1], np.float32)
+            st.action_norm = given = np.array([0.1, 0.5, -0.2, 0, 0, 0, 1], np.float32)
     act = next(iter(stats.values()))["action"]
     batcher = Batcher(episodes, enc, 32, seed=0, side_flip=0.5, side_flip_full=True,
                       action_stats=act)
@@ -371,7 +371,7 @@ def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data)
         assert int((action & (batch["labels"][b] != IGNORE)).sum()) == 8
         x, y, z = enc.actions.decode(batch["input_ids"][b][action][:3].tolist())
         assert abs(x - 0.1) < 0.01 and abs(z + 0.2) < 0.01
-        assert abs(y - (-0.5 - y_mirror_offset(act) if flip else 0.5)) < 0.01
+        assert abs(y - (mirror_y(given, act)[1] if flip else 0.5)) < 0.01
     assert 8 <= flips <= 24
     with pytest.raises(ValueError, match="set side_flip > 0"):
         Batcher(episodes, enc, 4, seed=0, side_flip_full=True, action_stats=act)

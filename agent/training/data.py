@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.reasoner import ecot
-from agent.reasoner.actions import ActionTokenizer
+from agent.reasoner.actions import ActionStats, ActionTokenizer
 from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 
 IGNORE = -100
@@ -358,7 +358,7 @@ class Batcher:
                              "POSITION, which this order writes after MOVE REASONING; use "
                              "order gripper-first")
         self.side_flip, self.side_flip_full = side_flip, side_flip_full
-        self.y_offset = y_mirror_offset(action_stats) if side_flip_full else 0.0
+        self.action_stats = action_stats
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
@@ -408,7 +408,7 @@ class Batcher:
                 trace = flip_side(step.reasoning, full) if src is None and draw < self.side_flip \
                     else None
                 if trace is not None:
-                    action = mirror_y(step.action_norm, self.y_offset) if full else \
+                    action = mirror_y(step.action_norm, self.action_stats) if full else \
                         step.action_norm
                     items[b] = (replace(step, reasoning=trace, action_norm=action), None)
                     flipped[b] = True
@@ -534,22 +534,16 @@ def flip_side(reasoning: str, full: bool = False) -> str | None:
     return ecot.format_trace([(tag, texts.get(tag, text)) for tag, text in trace.steps])
 
 
-def y_mirror_offset(action_stats: dict) -> float:
-    """For `mirror_y`: 2 (q99 + q01) / (q99 - q01) of the action's y (0 where the bounds are
-    symmetric), so that -y in metres is -y_norm - offset in OpenVLA's normalisation; 0 where
-    the statistics leave y unnormalised."""
-    q01, q99 = float(action_stats["q01"][1]), float(action_stats["q99"][1])
-    if not bool(action_stats.get("mask", [True] * 2)[1]):
-        return 0.0
-    return 2 * (q99 + q01) / max(q99 - q01, 1e-8)
-
-
-def mirror_y(action_norm: np.ndarray, offset: float) -> np.ndarray:
+def mirror_y(action_norm: np.ndarray, action_stats: dict) -> np.ndarray:
     """The normalised action with its y (base frame, sideways) move mirrored: -y in metres,
-    clipped to the bins' [-1, 1] (`y_mirror_offset`'s offset). The rest is kept: the twin's
-    no-turn demonstrations hardly roll or yaw, so their mirror is left out."""
+    normalised again with the same statistics (`_normalize`, so clipped to the bins' [-1, 1]).
+    The rest is kept: the twin's no-turn demonstrations hardly roll or yaw, so their mirror is
+    left out."""
+    q01, q99 = np.asarray(action_stats["q01"]), np.asarray(action_stats["q99"])
+    metres = ActionStats(q01, q99, np.asarray(action_stats["mask"], bool)).unnormalize(
+        action_norm)
     out = np.array(action_norm, np.float32, copy=True)
-    out[1] = np.clip(-out[1] - offset, -1.0, 1.0)
+    out[1] = _normalize(-metres, action_stats)[1]
     return out
 
 
