@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from agent.reasoner import corpus, ecot
-from agent.reasoner.actions import ActionTokenizer, action_ids_from_generated, load_stats
+from agent.reasoner.actions import (ActionStats, ActionTokenizer, action_ids_from_generated,
+                                    load_stats)
 
 
 def test_prompt_matches_ecot():
@@ -77,6 +78,13 @@ def test_unnormalize_q01_q99_gripper_untouched(tmp_path):
     assert np.allclose(out, [-0.02, 0.04, 0.0, -0.1, 0.1, 0.0, 0.7])
     with pytest.raises(ValueError, match="unnorm_key"):
         load_stats(tmp_path / "dataset_statistics.json", "libero_spatial")
+    # normalize is its inverse, clipped to [-1, 1]; without a mask the gripper is kept as is
+    assert np.allclose(s.normalize(out), [-1.0, 1.0, 0.0, -1.0, 1.0, 0.0, 0.7], atol=1e-6)
+    assert s.normalize(np.array([0.05, -0.09, 0, 0, 0, 0, 1.0])).dtype == np.float32
+    assert np.allclose(s.normalize(np.array([0.05, -0.09, 0, 0, 0, 0, 1.0]))[:2], [1.0, -1.0])
+    no_mask = ActionStats.from_dict({k: v for k, v in stats["bridge_orig"]["action"].items()
+                                     if k != "mask"})
+    assert no_mask.mask.tolist() == [True] * 6 + [False]
 
 
 def test_twin_tokenizer_layout():

@@ -327,16 +327,16 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
     assert flip_side(far) is not None and flip_side(far, full=True) is None
     stats = {"q01": [-0.02, -0.03, -0.02, -0.1, -0.1, -0.1, 0.0],
              "q99": [0.02, 0.01, 0.02, 0.1, 0.1, 0.1, 1.0], "mask": [True] * 6 + [False]}
-    un = ActionStats(np.array(stats["q01"]), np.array(stats["q99"]),
-                     np.array(stats["mask"])).unnormalize
+    un = ActionStats.from_dict(stats).unnormalize
     for y_m in (-0.025, -0.004, 0.0, 0.008):
         a = _normalize(np.array([0.01, y_m, -0.01, 0, 0, 0, 1], np.float32), stats)
-        m = mirror_y(a, stats)
+        m = mirror_y(a, ActionStats.from_dict(stats))
         assert np.allclose(un(m)[1], -y_m if -y_m <= 0.01 else 0.01, atol=1e-6)  # clipped at q99
         assert np.array_equal(np.delete(m, 1), np.delete(a, 1))
 
 
 def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data):
+    from agent.reasoner.actions import ActionStats
     from agent.reasoner.tokenizer import build_tokenizer
     from agent.training.data import (GROUP_INDEX, IGNORE, Batcher, Encoder, flip_side,
                                      flipped_labels, load_steps, mirror_y)
@@ -358,6 +358,7 @@ def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data)
             st.reasoning = _FLIP_TRACE
             st.action_norm = given = np.array([0.1, 0.5, -0.2, 0, 0, 0, 1], np.float32)
     act = next(iter(stats.values()))["action"]
+    stats_y = ActionStats.from_dict(act)
     batcher = Batcher(episodes, enc, 32, seed=0, side_flip=0.5, side_flip_full=True,
                       action_stats=act)
     batch = batcher.sample()
@@ -371,7 +372,7 @@ def test_a_fully_flipped_example_is_labelled_all_but_its_mirrored_box(tiny_data)
         assert int((action & (batch["labels"][b] != IGNORE)).sum()) == 8
         x, y, z = enc.actions.decode(batch["input_ids"][b][action][:3].tolist())
         assert abs(x - 0.1) < 0.01 and abs(z + 0.2) < 0.01
-        assert abs(y - (mirror_y(given, act)[1] if flip else 0.5)) < 0.01
+        assert abs(y - (mirror_y(given, stats_y)[1] if flip else 0.5)) < 0.01
     assert 8 <= flips <= 24
     with pytest.raises(ValueError, match="set side_flip > 0"):
         Batcher(episodes, enc, 4, seed=0, side_flip_full=True, action_stats=act)

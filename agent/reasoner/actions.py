@@ -69,6 +69,20 @@ class ActionStats:
     q99: np.ndarray
     mask: np.ndarray
 
+    @classmethod
+    def from_dict(cls, action: dict) -> "ActionStats":
+        """From a statistics file's `action` entry (`{"q01", "q99", "mask", ...}`); without a
+        mask, every dimension but the last (the gripper) is normalised."""
+        q01, q99 = np.asarray(action["q01"], float), np.asarray(action["q99"], float)
+        mask = np.asarray(action.get("mask", [True] * (len(q01) - 1) + [False]), bool)
+        return cls(q01, q99, mask)
+
+    def normalize(self, action: np.ndarray) -> np.ndarray:
+        """The inverse of `unnormalize`, clipped to the bins' [-1, 1] range (float32)."""
+        a = np.asarray(action, dtype=np.float64)
+        scaled = np.clip(2 * (a - self.q01) / np.maximum(self.q99 - self.q01, 1e-8) - 1, -1, 1)
+        return np.where(self.mask, scaled, a).astype(np.float32)
+
     def unnormalize(self, normalized: np.ndarray) -> np.ndarray:
         a = np.asarray(normalized, dtype=np.float64)
         scaled = 0.5 * (a + 1.0) * (self.q99 - self.q01) + self.q01
@@ -85,10 +99,7 @@ def load_stats(path: str | Path, unnorm_key: str = "") -> ActionStats:
         unnorm_key = next(iter(data))
     if unnorm_key not in data:
         raise ValueError(f"{path}: no unnorm_key {unnorm_key!r}; choose one of {sorted(data)}")
-    act = data[unnorm_key]["action"]
-    q01, q99 = np.asarray(act["q01"], float), np.asarray(act["q99"], float)
-    mask = np.asarray(act.get("mask", [True] * (len(q01) - 1) + [False]), bool)
-    return ActionStats(q01, q99, mask)
+    return ActionStats.from_dict(data[unnorm_key]["action"])
 
 
 def gripper_to_open01(value: float) -> float:

@@ -80,10 +80,7 @@ def gripper_by_phase(actions: np.ndarray, phases) -> np.ndarray:
 
 
 def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
-    q01, q99 = np.asarray(stats["q01"]), np.asarray(stats["q99"])
-    mask = np.asarray(stats["mask"], bool)
-    scaled = np.clip(2 * (action - q01) / np.maximum(q99 - q01, 1e-8) - 1, -1, 1)
-    return np.where(mask, scaled, action).astype(np.float32)
+    return ActionStats.from_dict(stats).normalize(action)
 
 
 def parse_data_spec(spec: str) -> list[tuple[str, int]]:
@@ -358,7 +355,8 @@ class Batcher:
                              "POSITION, which this order writes after MOVE REASONING; use "
                              "order gripper-first")
         self.side_flip, self.side_flip_full = side_flip, side_flip_full
-        self.action_stats = action_stats
+        self.action_stats = None if action_stats is None else \
+            ActionStats.from_dict(action_stats)
         self.steps = [s for ep in episodes for s in ep]
         self.episodes, self.enc, self.batch_size = episodes, encoder, batch_size
         self.stale_prob, self.max_lag = stale_prob, max_lag
@@ -534,16 +532,13 @@ def flip_side(reasoning: str, full: bool = False) -> str | None:
     return ecot.format_trace([(tag, texts.get(tag, text)) for tag, text in trace.steps])
 
 
-def mirror_y(action_norm: np.ndarray, action_stats: dict) -> np.ndarray:
+def mirror_y(action_norm: np.ndarray, stats: ActionStats) -> np.ndarray:
     """The normalised action with its y (base frame, sideways) move mirrored: -y in metres,
-    normalised again with the same statistics (`_normalize`, so clipped to the bins' [-1, 1]).
+    normalised again with the same statistics (so clipped to the bins' [-1, 1]).
     The rest is kept: the twin's no-turn demonstrations hardly roll or yaw, so their mirror is
     left out."""
-    q01, q99 = np.asarray(action_stats["q01"]), np.asarray(action_stats["q99"])
-    metres = ActionStats(q01, q99, np.asarray(action_stats["mask"], bool)).unnormalize(
-        action_norm)
     out = np.array(action_norm, np.float32, copy=True)
-    out[1] = _normalize(-metres, action_stats)[1]
+    out[1] = stats.normalize(-stats.unnormalize(action_norm))[1]
     return out
 
 
