@@ -631,7 +631,8 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
 def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):
     """`flip_sides`: only the steps that flip are scored (not the episode with two red
     cubes), each against its flipped trace: forced up to MOVE REASONING (the flipped side
-    written in), the sideways side is the flipped one on every step. The boxes must be given."""
+    written in), the sideways side is the flipped one on every step. The boxes must be given
+    (only they may be: the model then writes the gripper's points)."""
     from sim_twin.dataset import DatasetWriter, EpisodeData
     from agent.training.cli import run
     from agent.training.metrics import free_running_error
@@ -666,8 +667,11 @@ def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped
     assert plain["n"] == 6 and plain["side_acc"]["y"] == 1.0  # each against its own trace
     with pytest.raises(ValueError, match="no step"):
         free_running_error(ckpt, str(root), [1], force_upto=ecot.SUBTASK, flip_sides=True)
+    boxes = free_running_error(ckpt, str(root), [0, 1], max_steps=6, max_new_tokens=4,
+                               force_upto=ecot.VISIBLE, flip_sides=True)
+    assert boxes["n"] == 3  # only the mirrored box given: the model writes the points
     with pytest.raises(ValueError, match="must be given"):
-        free_running_error(ckpt, str(root), [0], force_upto=ecot.VISIBLE, flip_sides=True)
+        free_running_error(ckpt, str(root), [0], force_upto=ecot.PLAN, flip_sides=True)
     with pytest.raises(ValueError, match="must be given"):
         free_running_error(ckpt, str(root), [0], flip_sides=True)
 

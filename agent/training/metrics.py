@@ -86,7 +86,9 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     flipped trace (the target's box mirrored about the gripper's column, the sideways word
     swapped); with `force_upto` past the boxes and the point, side_acc's y is then the share
     whose side word follows the numbers written rather than the image (the action is the
-    image's and is not meaningful against the flipped trace's side). `flip_full`: the traces
+    image's and is not meaningful against the flipped trace's side). With `force_upto` the
+    boxes alone, the model writes the gripper's points itself: whether the side follows the
+    mirrored box rather than a path it draws from the image. `flip_full`: the traces
     are `flip_side(..., full=True)`'s, the gripper's next points mirrored too (what
     `--side-flip-full` trains on); same_way still scores against the recorded action."""
     import torch
@@ -108,10 +110,11 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     if force_upto is not None and force_upto not in ecot.TAGS[:-1]:
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")
-    if flip_sides and (force_upto is None or enc.order.index(force_upto) < max(
-            enc.order.index(t) for t in (ecot.VISIBLE, ecot.GRIPPER))):
-        raise ValueError("flip_sides: the flipped box and the gripper's point must be given; "
-                         "force the trace up to a tag after both (e.g. 'SUBTASK:' in the "
+    if flip_sides and (force_upto is None or
+                       enc.order.index(force_upto) < enc.order.index(ecot.VISIBLE)):
+        raise ValueError("flip_sides: the flipped box must be given; force the trace up to "
+                         "'VISIBLE OBJECTS:' (the model writes the gripper's points) or a tag "
+                         "after it and the gripper's point (e.g. 'SUBTASK:' in the "
                          "gripper-first order)")
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in (ep[:first_steps] if first_steps else ep)]
@@ -223,9 +226,9 @@ def main(argv=None) -> int:
                    help="with --free: score only each episode's first N steps (near the ready "
                         "pose, a closed loop's first moves)")
     p.add_argument("--flip-sides", action="store_true",
-                   help="with --free and --force-upto past the boxes and the gripper's point: "
-                        "score side-flipped traces (the target's box mirrored about the "
-                        "gripper's column), whether the side word follows the written numbers")
+                   help="with --free and --force-upto the boxes or later: score side-flipped "
+                        "traces (the target's box mirrored about the gripper's column), "
+                        "whether the side word follows the written numbers")
     p.add_argument("--flip-full", action="store_true",
                    help="with --flip-sides: the gripper's next points mirrored too, as "
                         "--side-flip-full trains")
