@@ -676,6 +676,65 @@ def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped
         free_running_error(ckpt, str(root), [0], flip_sides=True)
 
 
+def test_number_targets_spread_each_value_over_its_neighbours_of_the_same_form():
+    """`number_targets`: a number token's row sums to 1, peaks at its own value, gives the
+    next value more than a far one and nothing to the other form ("94" against "Ġ94") or to
+    words; a word's row is empty."""
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.loop import number_targets
+    tok = build_tokenizer()
+    v = tok.get_vocab()
+    is_number, soft = number_targets(tok, 2.0)
+    row = soft[v["\u012094"]]
+    assert abs(float(row.sum()) - 1.0) < 1e-5 and int(row.argmax()) == v["\u012094"]
+    assert row[v["\u012093"]] > row[v["\u012090"]] > row[v["\u0120150"]] >= 0
+    assert float(row[v["94"]]) == 0.0 and float(row[v["93"]]) == 0.0
+    assert bool(is_number[v["94"]]) and not bool(is_number[v["\u0120cube"]])
+    assert float(soft[v["\u0120cube"]].sum()) == 0.0
+
+
+def test_the_soft_number_loss_charges_a_near_miss_less_than_a_far_one():
+    """`losses(..., numbers=)`: on a box's number label, a prediction one pixel off costs less
+    than one 56 px off (the plain cross-entropy charges both the same); the per-group sums
+    logged stay the plain cross-entropy; labels outside the coordinates are untouched."""
+    from types import SimpleNamespace
+    import torch
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import GROUP_INDEX, IGNORE
+    from agent.training.loop import losses, number_targets
+    tok = build_tokenizer()
+    v = tok.get_vocab()
+    numbers = number_targets(tok, 2.0)
+    target = v["\u012094"]
+
+    def run(guess, group, soft):
+        logits = torch.zeros(1, 3, len(tok))
+        logits[0, 1, guess] = 8.0  # position 1 predicts ids[2], the number
+        model = lambda *a, **k: SimpleNamespace(logits=logits)
+        batch = {"input_ids": torch.tensor([[1, 5, target]]),
+                 "labels": torch.tensor([[IGNORE, IGNORE, target]]),
+                 "groups": torch.tensor([[-1, group, group]]),
+                 "attention_mask": torch.ones(1, 3), "pixel_values": None}
+        loss, sums, _, _ = losses(model, batch, 2.0, False, numbers=numbers if soft else None)
+        return float(loss), float(sums[group])
+
+    box = GROUP_INDEX[ecot.VISIBLE]
+    near, far = v["\u012093"], v["\u0120150"]
+    assert abs(run(near, box, False)[0] - run(far, box, False)[0]) < 1e-5
+    assert run(near, box, True)[0] < run(far, box, True)[0] - 1.0
+    assert run(near, box, True)[1] == pytest.approx(run(near, box, False)[1])
+    plan = GROUP_INDEX[ecot.PLAN]  # no coordinates there: the plain loss
+    assert run(near, plan, True)[0] == pytest.approx(run(near, plan, False)[0])
+
+
+def test_number_sigma_trains_and_refuses_a_negative_width(tiny_data, tmp_path, capsys):
+    from agent.training.cli import run
+    assert run(_args(tiny_data, tmp_path / "soft", steps=2, number_sigma_px=2.0)) == 0
+    assert (tmp_path / "soft" / "export" / "config.json").exists()
+    _refused(capsys, _args(tiny_data, tmp_path / "neg", steps=1, number_sigma_px=-1.0),
+             "number_sigma_px = -1.0")
+
+
 def test_same_way_scores_only_the_axes_a_label_moves_along():
     from agent.training.metrics import same_way
     moves = [(np.array([0.01, -0.02, 0.0]), np.array([0.02, 0.01, 0.001])),  # x right, y wrong

@@ -84,6 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "
                         "and cosines of its value, SCALE times the rows' mean norm, so a "
                         "pixel's order is linear in its embedding (0: off)")
+    p.add_argument("--number-sigma", dest="number_sigma_px", type=float,
+                   default=TrainConfig.number_sigma_px, metavar="PX",
+                   help="train the boxes' and the gripper's points' number tokens toward a "
+                        "Gaussian PX pixels wide over the neighbouring values, so a near miss "
+                        "costs less than a far one (0: off, the plain cross-entropy)")
     p.add_argument("--side-flip", type=float, default=TrainConfig.side_flip, metavar="P",
                    help="the share of examples whose written trace has the target's box mirrored "
                         "about the gripper's column and the left/right side word swapped to "

@@ -85,6 +85,12 @@ class TrainConfig:
                                  # row too) the sines and cosines of its value, this many times
                                  # the rows' mean norm (0: off; session 14): "156 > 128" becomes
                                  # linear in the embeddings the side words are read from
+    number_sigma_px: float = 0.0  # train the coordinates' number tokens (VISIBLE OBJECTS'
+                                 # boxes, GRIPPER POSITION's points) toward a Gaussian this many
+                                 # pixels wide over the neighbouring values of the same form, not
+                                 # the one token: 93 for 94 is a near miss, not another class
+                                 # (`number_targets`; 0: off; session 23). Validation keeps the
+                                 # plain cross-entropy
     side_flip: float = 0.0       # the share of examples whose trace has its target's box
                                  # mirrored about the gripper's column and the sideways side
                                  # word swapped to match, labelled up to that word (data.
@@ -143,8 +149,35 @@ def label_weights(labels, groups, action_weight: float, side_ids=(), side_weight
     return w
 
 
-def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_weight: float = 1.0):
-    """(weighted mean loss, per-group CE sums, per-group counts, tokens run)."""
+def number_targets(tokenizer, sigma_px: float):
+    """(is_number, soft): a (vocab,) bool tensor of the number tokens (`number_token_values`)
+    and a (vocab, vocab) float tensor whose row of a number token is a Gaussian of `sigma_px`
+    over the values of the tokens of its form (with or without the byte-level space), summing
+    to 1 and peaked at its own value; other rows are 0."""
+    import torch
+    from agent.reasoner.tokenizer import number_token_values
+    values = number_token_values(tokenizer)
+    if not values:
+        raise ValueError("number_sigma_px: the tokenizer has no number tokens; set it to 0")
+    vocab = {i: t for t, i in tokenizer.get_vocab().items()}
+    n = len(tokenizer)
+    is_number, soft = torch.zeros(n, dtype=torch.bool), torch.zeros(n, n)
+    for spaced in (False, True):
+        ids = [i for i in values if vocab[i].startswith("\u0120") == spaced]
+        if not ids:
+            continue
+        v = torch.tensor([values[i] for i in ids], dtype=torch.float32)
+        g = torch.exp(-0.5 * ((v[:, None] - v[None, :]) / sigma_px) ** 2)
+        soft[torch.tensor(ids)[:, None], torch.tensor(ids)[None, :]] = g / g.sum(1, keepdim=True)
+        is_number[ids] = True
+    return is_number, soft
+
+
+def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_weight: float = 1.0,
+           numbers=None):
+    """(weighted mean loss, per-group CE sums, per-group counts, tokens run). `numbers`
+    (`number_targets`' pair): the coordinates' number labels are trained toward their soft
+    rows instead; the per-group sums stay the plain cross-entropy."""
     import torch
     import torch.nn.functional as F
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -157,7 +190,16 @@ def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_wei
                          ignore_index=D.IGNORE, reduction="none").view_as(labels)
     valid = labels != D.IGNORE
     w = label_weights(labels, groups, action_weight, side_ids, side_weight)
-    loss = (ce * w).sum() / w.sum().clamp_min(1.0)
+    trained = ce
+    if numbers is not None:
+        is_number, soft = numbers
+        coords = torch.isin(groups, torch.tensor([D.GROUP_INDEX[ecot.VISIBLE],
+                                                  D.GROUP_INDEX[ecot.GRIPPER]]))
+        hit = valid & coords & is_number[labels.clamp_min(0)]
+        if hit.any():
+            soft_ce = -(soft[labels[hit]] * F.log_softmax(logits[hit], -1)).sum(-1)
+            trained = ce.masked_scatter(hit, soft_ce)
+    loss = (trained * w).sum() / w.sum().clamp_min(1.0)
     g = groups.clamp_min(0)
     sums = torch.zeros(len(D.GROUPS)).scatter_add_(0, g[valid], ce[valid].detach())
     counts = torch.zeros(len(D.GROUPS)).scatter_add_(0, g[valid], torch.ones_like(ce[valid]))
@@ -237,6 +279,11 @@ class Trainer:
             raise ValueError(f"number_embed = {cfg.number_embed}: a scale is >= 0 (0: off)")
         if cfg.number_embed > 0:
             self._add_number_waves(cfg.number_embed)
+        if not cfg.number_sigma_px >= 0:
+            raise ValueError(f"number_sigma_px = {cfg.number_sigma_px}: a width is >= 0 px "
+                             "(0: off)")
+        self.numbers = number_targets(tokenizer, cfg.number_sigma_px) \
+            if cfg.number_sigma_px > 0 else None
         if cfg.freeze_vision:
             if "vision" not in self.init_parts:  # a fresh tower held fixed: random features
                 raise ValueError(
@@ -415,7 +462,7 @@ class Trainer:
         else:
             loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight,
                                                 self.cfg.bf16, self.side_ids,
-                                                self.cfg.side_weight)
+                                                self.cfg.side_weight, self.numbers)
             total = loss
             if self.aux is not None:
                 extra, self.last_aux = self.aux_losses(batch)
