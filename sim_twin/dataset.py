@@ -259,11 +259,10 @@ def decode_jpeg(blob: bytes) -> np.ndarray:
 
 
 def normalize_actions(action: np.ndarray, stats: dict) -> np.ndarray:
-    """OpenVLA's BOUNDS_Q99: 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1] where `mask`."""
-    q01, q99 = np.asarray(stats["q01"]), np.asarray(stats["q99"])
-    mask = np.asarray(stats["mask"], bool)
-    scaled = np.clip(2 * (action - q01) / np.maximum(q99 - q01, 1e-8) - 1, -1, 1)
-    return np.where(mask, scaled, action).astype(np.float32)
+    """OpenVLA's BOUNDS_Q99: 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1] where `mask`
+    (`ActionStats.normalize`)."""
+    from agent.reasoner.actions import ActionStats  # numpy only
+    return ActionStats.from_dict(stats).normalize(action)
 
 
 def load_episode(root: str | Path, index: int, images: bool = True) -> dict:

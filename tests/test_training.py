@@ -312,7 +312,7 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
     the move MOVE REASONING ends with and in MOVE; mirrored back it is the label again. A point
     mirrored off the frame is no clean flip. The action's y is mirrored in metres."""
     from agent.reasoner.actions import ActionStats
-    from agent.training.data import _normalize, flip_side, mirror_y
+    from agent.training.data import flip_side, mirror_y
     flipped = ecot.parse_trace(flip_side(_FLIP_TRACE, full=True))
     assert ecot.parse_gripper(flipped.get(ecot.GRIPPER)) == [
         (120, 90), (119, 95), (118, 100), (117, 105), (116, 110)]
@@ -327,10 +327,11 @@ def test_a_full_side_flip_mirrors_the_path_the_move_and_the_action_with_the_side
     assert flip_side(far) is not None and flip_side(far, full=True) is None
     stats = {"q01": [-0.02, -0.03, -0.02, -0.1, -0.1, -0.1, 0.0],
              "q99": [0.02, 0.01, 0.02, 0.1, 0.1, 0.1, 1.0], "mask": [True] * 6 + [False]}
-    un = ActionStats.from_dict(stats).unnormalize
+    norm = ActionStats.from_dict(stats)
+    un = norm.unnormalize
     for y_m in (-0.025, -0.004, 0.0, 0.008):
-        a = _normalize(np.array([0.01, y_m, -0.01, 0, 0, 0, 1], np.float32), stats)
-        m = mirror_y(a, ActionStats.from_dict(stats))
+        a = norm.normalize(np.array([0.01, y_m, -0.01, 0, 0, 0, 1], np.float32))
+        m = mirror_y(a, norm)
         assert np.allclose(un(m)[1], -y_m if -y_m <= 0.01 else 0.01, atol=1e-6)  # clipped at q99
         assert np.array_equal(np.delete(m, 1), np.delete(a, 1))
 

@@ -79,10 +79,6 @@ def gripper_by_phase(actions: np.ndarray, phases) -> np.ndarray:
     return out
 
 
-def _normalize(action: np.ndarray, stats: dict) -> np.ndarray:
-    return ActionStats.from_dict(stats).normalize(action)
-
-
 def parse_data_spec(spec: str) -> list[tuple[str, int]]:
     """`--data`: `DIR` or a comma list `DIR,DIR2*3`: (directory, weight) pairs; a weight K
     repeats that directory's training episodes K times (its held-out ones are not repeated)."""
@@ -135,7 +131,7 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
     root = Path(root)
     if stats is None:
         stats = json.loads((root / "dataset_statistics.json").read_text())
-    act_stats = next(iter(stats.values()))["action"]
+    norm = ActionStats.from_dict(next(iter(stats.values()))["action"])  # built once
     paths = episode_files(root)
     paths = [paths[i] for i in indices if -len(paths) <= i < len(paths)] if indices else \
         paths[:max_episodes]
@@ -150,7 +146,7 @@ def load_steps(root: str | Path, max_episodes: int | None = None,
         has_state, has_phase = "observation.state" in names, PHASE_KEY in names
         t = f.read(columns=columns + ["observation.state"] * has_state
                    + [PHASE_KEY] * has_phase).to_pydict()
-        acts = _normalize(np.asarray(t["action"], np.float32), act_stats)
+        acts = norm.normalize(np.asarray(t["action"], np.float32))
         if has_phase:
             acts = gripper_by_phase(acts, t[PHASE_KEY])
         states = np.asarray(t["observation.state"], np.float32) if has_state else \
