@@ -132,6 +132,10 @@ class PolicyConfig:
     # Reasoner: the key in dataset_statistics.json used to un-normalise actions.
     unnorm_key: str = ""
     device: Literal["cpu", "cuda"] = "cpu"
+    # Reasoner: a twin checkpoint that ships layout heads (heads.safetensors) has them write
+    # VISIBLE OBJECTS and GRIPPER POSITION's first point off the vision tower, the decoder the
+    # rest (agent/reasoner/models/heads.py); false: the decoder writes them too.
+    layout_heads: bool = True
     # Reasoner: the nice value of its model threads (0..19; the bus's threads keep theirs). The
     # model is the one CPU hog; at nice 10 the executor's receiving threads, the twin and the
     # camera preempt it whenever they wake (`bench executor` on 2 cores: action delivery to the

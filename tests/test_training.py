@@ -508,9 +508,13 @@ def test_point_targets_place_each_point_within_its_patch():
                                               "140, 140], a red cube [10, 10, 20, 20], a pen "
                                               "[0, 0, 10, 250]"),
                                (ecot.GRIPPER, "[40, 230, 10, 10, 12, 12, 14, 14, 16, 16]")])
-    off, mask = point_targets(trace, {"a bowl": 1, "a red cube": 2}, grid=8, gripper_class=3)
-    assert off.shape == (64, 3, 2) and mask.shape == (64, 3)
-    off, mask = off.reshape(8, 8, 3, 2), mask.reshape(8, 8, 3)
+    off, mask, ext = point_targets(trace, {"a bowl": 1, "a red cube": 2}, grid=8, gripper_class=3)
+    assert off.shape == ext.shape == (64, 3, 2) and mask.shape == (64, 3)
+    off, mask, ext = off.reshape(8, 8, 3, 2), mask.reshape(8, 8, 3), ext.reshape(8, 8, 3, 2)
+    # The extents: each box's half size in cells, for the patches near it; none for the gripper.
+    assert ext[4, 4, 0] == pytest.approx([52 / 32, 52 / 32])
+    assert ext[0, 0, 1] == pytest.approx([5 / 32, 5 / 32])
+    assert not ext[..., 2, :].any() and not ext[~mask].any()
     # 32 px cells: the bowl's centre (148, 148) is in cell (4, 4), 4 px right of and below its
     # centre (144, 144); the patches around it (3x3) point at it too.
     assert mask[..., 0].sum() == 9 and mask[3:6, 3:6, 0].all()
@@ -523,8 +527,21 @@ def test_point_targets_place_each_point_within_its_patch():
     # The gripper's pixel (40, 230): cell (row 7, col 1); "a pen" is not a class.
     assert off[7, 1, 2] == pytest.approx([(40 - 48) / 32, (230 - 240) / 32])
     assert mask[..., 2].sum() == 6
-    empty_off, empty_mask = point_targets(ecot.format_trace([(ecot.TASK, "x")]), {"a bowl": 1}, 8)
+    empty_off, empty_mask, _ = point_targets(ecot.format_trace([(ecot.TASK, "x")]),
+                                             {"a bowl": 1}, 8)
     assert not empty_mask.any() and not empty_off.any()
+
+
+def test_object_order_is_the_traces_listing_order():
+    from agent.training.data import Step, object_order
+
+    def step(visible):
+        return Step(episode=0, t=0, image_jpeg=b"", instruction="x",
+                    reasoning=ecot.format_trace([(ecot.VISIBLE, visible)]),
+                    action_norm=np.zeros(7, np.float32))
+    eps = [[step("a bowl [1, 1, 9, 9], a red cube [1, 1, 2, 2], a can [3, 3, 4, 4]")],
+           [step("a plate [1, 1, 9, 9], a can [3, 3, 4, 4]"), step("a bowl [1, 1, 9, 9]")]]
+    assert object_order(eps) == ["a bowl", "a plate", "a red cube", "a can"]
 
 
 def test_aux_losses_are_logged_validated_and_resumed_exactly(tiny_data, tmp_path, capsys):
@@ -804,7 +821,14 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
     rows = [r for r in log if "loss" in r]
     assert rows and all(r["loss_by_tag"] == {} and r["point_loss"] > 0 for r in rows)
     assert any("val_point_px" in r for r in log)
+    assert all(r["extent_px"] > 0 for r in rows)
     assert (tmp_path / "vis" / "loss.png").stat().st_size > 0
+    # The box, point and extent heads are exported as the layout heads; the frozen tower's
+    # decoder run keeps them (the tower they read has not changed).
+    from agent.reasoner.models.heads import HEADS_FILE, LayoutHeads
+    heads = LayoutHeads.load(tmp_path / "vis" / "export")
+    assert heads is not None and heads.heads.classes[-1] == "the gripper"
+    assert LayoutHeads.load(tmp_path / "base" / "export") is None
     assert run(_args(tiny_data, tmp_path / "dec", steps=3, freeze_vision=True, image_pos=True,
                      init_from=str(tmp_path / "vis" / "export"))) == 0
     dec = TwinPolicy.load(tmp_path / "dec" / "export")
@@ -812,6 +836,9 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
         assert torch.equal(a, b), k
     assert any(not torch.equal(a, b) for a, b in zip(vis.llm.state_dict().values(),
                                                      dec.llm.state_dict().values()))
+    assert (tmp_path / "dec" / "export" / HEADS_FILE).read_bytes() == \
+        (tmp_path / "vis" / "export" / HEADS_FILE).read_bytes()
+    assert LayoutHeads.load(tmp_path / "dec" / "export").heads.classes == heads.heads.classes
     from agent.reasoner.models.twin import grid_embedding
     assert dec.cfg.image_pos and not torch.equal(dec.image_pos, grid_embedding(dec.cfg))  # trained
     from agent.training.loop import Trainer, TrainConfig

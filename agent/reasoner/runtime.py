@@ -27,6 +27,7 @@ class ReasonerSpec:
     unnorm_key: str = ""
     cache_dir: str = ""         # where `tiny` is generated ("" = ~/.cache/ecot-agent)
     force_budget: bool | None = None  # None: forced ECoT step lengths iff random weights
+    layout_heads: bool = True   # a checkpoint's layout heads write VISIBLE OBJECTS (models/heads.py)
 
     @property
     def dtype(self) -> str:
@@ -85,7 +86,8 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
         quantize = SCHEDULERS[spec.mode].quantize
         if quantize and spec.device == "cuda":
             quantize = "bnb8"
-        policy = load_policy(path, spec.dtype, spec.device, spec.unnorm_key, quantize)
+        policy = load_policy(path, spec.dtype, spec.device, spec.unnorm_key, quantize,
+                             layout_heads=spec.layout_heads)
     engine = engine or make_engine(spec.engine, policy)
     force = policy.random_init if spec.force_budget is None else spec.force_budget
     if force:
@@ -96,4 +98,5 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
 def spec_from_config(cfg) -> ReasonerSpec:
     p = cfg.policy
     return ReasonerSpec(model=p.model, engine=p.engine, mode=p.mode, device=p.device,
-                        unnorm_key=p.unnorm_key, cache_dir=str(Path(cfg.logger.dir) / "cache"))
+                        unnorm_key=p.unnorm_key, layout_heads=p.layout_heads,
+                        cache_dir=str(Path(cfg.logger.dir) / "cache"))

@@ -1,6 +1,7 @@
 """Training-only heads on the vision tower's tokens: they make the tower say, in its own
 features, where things are, so that the decoder can read positions off an unseen layout rather
-than remember each layout's trace. Neither is part of the exported checkpoint.
+than remember each layout's trace. The box, point and extent heads are
+exported with the checkpoint (`export_heads`); the state head is training-only.
 
 - the box head (`box_weight`): per image token, a linear classifier of which object's VISIBLE
   OBJECTS box covers that patch, or whether the gripper's pixel (GRIPPER POSITION's first point)
@@ -9,7 +10,10 @@ than remember each layout's trace. Neither is part of the exported checkpoint.
   (within one patch), where that object's box centre, or the gripper's pixel, is from the
   token's centre, in patches (`data.point_targets`; smooth L1). A class per patch places a
   10 px cube to a 32 px cell, 20 px off as text (docs/training.md); this asks the tower for a
-  fraction of a cell, which is what a grasp needs;
+  fraction of a cell, which is what a grasp needs. With it, the extent head: the same
+  patches' box half width and height (0 for the gripper's pixel), so that the box head, the
+  point head and the extent head together write VISIBLE OBJECTS and the gripper's pixel
+  (agent/reasoner/models/heads.py, exported with the checkpoint: `export_heads`);
 - the state head (`state_weight`): one linear map from all the image tokens to the TCP's
   position (x, y, z in the base frame, `observation.state`) and the gripper's opening,
   standardised with the training episodes' mean and spread. The reasoning's MOVE REASONING (is
@@ -26,9 +30,9 @@ import torch.nn.functional as F
 
 from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 
-from .data import BOX_IMAGE_PX
+from agent.reasoner.models.heads import GRIPPER_CLASS, LayoutHeads  # noqa: F401 (re-exported)
 
-GRIPPER_CLASS = "the gripper"     # the box head's class for the TCP's pixel
+from .data import BOX_IMAGE_PX
 # The state head's targets: observation.state's x, y, z (m) and gripper opening (0..1), the
 # quantities a policy with proprioception takes as input.
 STATE_DIMS = OBSERVATION_STATE_DIMS
@@ -47,11 +51,13 @@ class AuxHeads(torch.nn.Module):
         self.box = torch.nn.Linear(width, n_box_classes + 1) if box and n_box_classes else None
         self.state = torch.nn.Linear(n_tokens * width, len(STATE_DIMS)) if state else None
         self.points = torch.nn.Linear(width, 2 * n_box_classes) if points and n_box_classes else None
+        self.extent = torch.nn.Linear(width, 2 * n_box_classes) if self.points is not None else None
 
     def losses(self, tokens: torch.Tensor, batch: dict) -> dict[str, torch.Tensor | float]:
-        """{"box_loss", "box_acc" (on the patches that hold something), "point_loss",
-        "point_px" (the mean error of an offset, in the labels' pixels), "state_loss" (mean
-        squared error in standard deviations)} for the heads there are."""
+        """{"box_loss", "box_acc" (on the patches that hold something), "point_loss" (the
+        offsets' and the extents'), "point_px" (the mean error of an offset, in the labels'
+        pixels), "extent_px" (of a half size), "state_loss" (mean squared error in standard
+        deviations)} for the heads there are."""
         tokens = tokens.float()
         out: dict = {}
         if self.box is not None:
@@ -69,7 +75,25 @@ class AuxHeads(torch.nn.Module):
             out["point_loss"] = F.smooth_l1_loss(err, torch.zeros_like(err), beta=0.1) \
                 if mask.any() else pred.sum() * 0.0
             out["point_px"] = float(err.detach().abs().mean()) * cell_px if mask.any() else 0.0
+            ext = self.extent(tokens).reshape(*tokens.shape[:2], -1, 2)
+            e_err = (ext - batch["extents"])[mask]
+            if mask.any():
+                out["point_loss"] = out["point_loss"] + F.smooth_l1_loss(
+                    e_err, torch.zeros_like(e_err), beta=0.1)
+            out["extent_px"] = float(e_err.detach().abs().mean()) * cell_px if mask.any() else 0.0
         if self.state is not None:
             pred = self.state(tokens.reshape(tokens.shape[0], -1))
             out["state_loss"] = F.mse_loss(pred, batch["state"])
         return out
+
+
+def export_heads(aux: AuxHeads, classes: list[str], grid: int, order: list[str], ckpt_dir) -> bool:
+    """Writes the box, point and extent heads into an exported checkpoint as its layout heads
+    (agent/reasoner/models/heads.py); False (nothing written) without all three."""
+    if aux.box is None or aux.points is None or aux.extent is None:
+        return False
+    heads = LayoutHeads(aux.box.in_features, classes, grid)
+    heads.load_state_dict({f"{part}.{k}": v for part in ("box", "points", "extent")
+                           for k, v in getattr(aux, part).state_dict().items()})
+    heads.save(ckpt_dir, order)
+    return True

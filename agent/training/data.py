@@ -36,6 +36,7 @@ import json
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -174,6 +175,18 @@ def object_names(episodes: list[list[Step]]) -> list[str]:
     return sorted({name for ep in episodes for s in ep for name, _ in visible_boxes(s.reasoning)})
 
 
+def object_order(episodes: list[list[Step]]) -> list[str]:
+    """The object names in the order the traces list them (by each name's mean place in its
+    VISIBLE OBJECTS list, 0 first, 1 last): the order a layout head writes them in."""
+    places: dict[str, list[float]] = {}
+    for ep in episodes:
+        for s in ep:
+            names = [n for n, _ in visible_boxes(s.reasoning)]
+            for i, n in enumerate(names):
+                places.setdefault(n, []).append(i / max(1, len(names) - 1))
+    return sorted(places, key=lambda n: (float(np.mean(places[n])), n))
+
+
 def patch_labels(reasoning: str, classes: dict[str, int], grid: int,
                  gripper_class: int = 0) -> np.ndarray:
     """[grid * grid] int64, row-major like the image tokens: the class of the smallest box that
@@ -196,33 +209,43 @@ def patch_labels(reasoning: str, classes: dict[str, int], grid: int,
     return out.reshape(-1)
 
 
+class PointTargets(NamedTuple):
+    offsets: np.ndarray   # [grid * grid, K, 2] float32: the point from the patch's centre, cells
+    mask: np.ndarray      # [grid * grid, K] bool: the patch is near a point of that class
+    extents: np.ndarray   # [grid * grid, K, 2] float32: that box's half width and height, cells
+                          # (0 for the gripper's pixel, which has no box)
+
+
 def point_targets(reasoning: str, classes: dict[str, int], grid: int,
-                  gripper_class: int = 0, radius_cells: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(offsets [grid * grid, K, 2] float32, mask [grid * grid, K] bool), K = the classes: for
-    each patch within `radius_cells` (Chebyshev) of a point of class k (k - 1 in the arrays:
-    an object's box centre, or the gripper's pixel, GRIPPER POSITION's first point), where that
-    point is from the patch's centre, in cells (x, y). A name that appears twice is the nearer
-    one to each patch. The head that regresses these has to place things to a fraction of a
-    patch, which a class per patch (`patch_labels`) cannot ask of the tower."""
+                  gripper_class: int = 0, radius_cells: int = 1) -> PointTargets:
+    """K = the classes: for each patch within `radius_cells` (Chebyshev) of a point of class k
+    (k - 1 in the arrays: an object's box centre, or the gripper's pixel, GRIPPER POSITION's
+    first point), where that point is from the patch's centre and, for a box, its half size,
+    in cells (x, y). A name that appears twice is the nearer one to each patch. The head that
+    regresses these has to place things to a fraction of a patch, which a class per patch
+    (`patch_labels`) cannot ask of the tower; with the extents a box can be written from the
+    heads alone (agent/reasoner/models/heads.py)."""
     k = max([*classes.values(), gripper_class])
     offsets = np.zeros((grid * grid, k, 2), np.float32)
+    extents = np.zeros((grid * grid, k, 2), np.float32)
     best = np.full((grid * grid, k), np.inf)
     cell = BOX_IMAGE_PX / grid
     trace = ecot.parse_trace(reasoning)
-    points = [(classes[n], ((x1 + x2) / 2, (y1 + y2) / 2))
+    points = [(classes[n], ((x1 + x2) / 2, (y1 + y2) / 2), (abs(x2 - x1) / 2, abs(y2 - y1) / 2))
               for n, (x1, y1, x2, y2) in ecot.parse_boxes(trace.get(ecot.VISIBLE)) if n in classes]
     grip = ecot.parse_gripper(trace.get(ecot.GRIPPER))
     if gripper_class and grip:
-        points.append((gripper_class, tuple(float(v) for v in grip[0])))
+        points.append((gripper_class, tuple(float(v) for v in grip[0]), (0.0, 0.0)))
     rows, cols = np.divmod(np.arange(grid * grid), grid)
     centres = np.stack([(cols + 0.5) * cell, (rows + 0.5) * cell], 1)
-    for c, (x, y) in points:
+    for c, (x, y), half in points:
         d = (np.array([x, y]) - centres) / cell
         near = np.abs(d).max(1) <= radius_cells + 0.5
         dist = np.hypot(d[:, 0], d[:, 1])
         take = near & (dist < best[:, c - 1])
         offsets[take, c - 1], best[take, c - 1] = d[take], dist[take]
-    return offsets, np.isfinite(best)
+        extents[take, c - 1] = np.asarray(half, np.float32) / cell
+    return PointTargets(offsets, np.isfinite(best), extents)
 
 
 class Encoder:
@@ -610,8 +633,9 @@ def collate(enc: Encoder, items, augment=None, targets: AuxTargets | None = None
     if t.box_classes and t.points:
         pts = [point_targets(step.reasoning, t.box_classes, t.grid, t.gripper_class)
                for step, _ in items]
-        batch["points"] = torch.from_numpy(np.stack([o for o, _ in pts]))
-        batch["point_mask"] = torch.from_numpy(np.stack([m for _, m in pts]))
+        batch["points"] = torch.from_numpy(np.stack([p.offsets for p in pts]))
+        batch["point_mask"] = torch.from_numpy(np.stack([p.mask for p in pts]))
+        batch["extents"] = torch.from_numpy(np.stack([p.extents for p in pts]))
     if t.state_mean is not None:
         if any(step.state is None for step, _ in items):
             raise ValueError("the state head needs observation.state in every recorded step")

@@ -249,6 +249,8 @@ class Trainer:
                                  patch_px=32 if cfg.vision_stem == "conv" else 28, **proprio)
         self.model = TwinPolicy(self.model_cfg).train()
         self.aux, self.box_names, self._vision_out = None, [], {}
+        self.box_order: list[str] = []    # the layout heads' listing order (data.object_order)
+        self.heads_from: Path | None = None  # a frozen tower's checkpoint whose heads it keeps
         self.last_aux: dict[str, float] = {}  # the last step's auxiliary losses (aux.AuxHeads)
         for key in ("box_weight", "state_weight", "point_weight"):
             if not getattr(cfg, key) >= 0:
@@ -315,6 +317,7 @@ class Trainer:
         classes, mean, std = None, None, None
         if self.cfg.box_weight > 0 or self.cfg.point_weight > 0:
             self.box_names = D.object_names(train) + [GRIPPER_CLASS]
+            self.box_order = D.object_order(train)
             if len(self.box_names) == 1:
                 raise ValueError("box_weight or point_weight > 0, but no VISIBLE OBJECTS box in "
                                  "the demonstrations")
@@ -362,6 +365,11 @@ class Trainer:
         if self.model.image_pos is not None and src.image_pos is not None:
             self.model.image_pos.data.copy_(src.image_pos.data)
             self.init_parts.append("image_pos")
+        from agent.reasoner.models.heads import HEADS_FILE
+        if self.cfg.freeze_vision and "vision" in self.init_parts and \
+                (Path(ckpt_dir) / HEADS_FILE).is_file():
+            self.heads_from = Path(ckpt_dir)  # the tower does not change: its heads still read it
+            self.init_parts.append("layout heads")
 
     def _add_number_waves(self, scale: float) -> None:
         """Adds to each number token's embedding row (`number_token_values`: "156" and "Ġ156")
@@ -440,6 +448,7 @@ class Trainer:
         meta["training"] = {"steps": self.step, "seed": self.cfg.seed, "data": self.cfg.data,
                             "batch_size": self.cfg.batch_size, "train_steps_in_data": self.n_train_steps}
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+        self._export_heads(tmp)
         old = dest.with_name(dest.name + ".old")
         shutil.rmtree(old, ignore_errors=True)
         if dest.exists():
@@ -447,6 +456,21 @@ class Trainer:
         tmp.rename(dest)
         shutil.rmtree(old, ignore_errors=True)
         return dest
+
+    def _export_heads(self, dest: Path) -> None:
+        """The layout heads into an export: this run's box, point and extent heads, or the
+        frozen tower's checkpoint's (agent/reasoner/models/heads.py)."""
+        from agent.reasoner.models.heads import HEADS_FILE
+        from .aux import export_heads
+        if self.aux is not None:
+            grid = self.model_cfg.image_size_px // self.model_cfg.patch_px
+            if export_heads(self.aux, self.box_names, grid, self.box_order, dest):
+                return
+        if self.heads_from is not None:
+            shutil.copy2(self.heads_from / HEADS_FILE, dest / HEADS_FILE)
+            meta = json.loads((dest / "config.json").read_text())
+            meta["heads"] = json.loads((self.heads_from / "config.json").read_text())["heads"]
+            (dest / "config.json").write_text(json.dumps(meta, indent=2))
 
     # -- one step --------------------------------------------------------------------------
 

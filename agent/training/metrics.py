@@ -68,7 +68,7 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None,
                        first_steps: int = 0, flip_sides: bool = False,
-                       flip_full: bool = False) -> dict:
+                       flip_full: bool = False, heads: bool = False) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -90,7 +90,12 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     boxes alone, the model writes the gripper's points itself: whether the side follows the
     mirrored box rather than a path it draws from the image. `flip_full`: the traces
     are `flip_side(..., full=True)`'s, the gripper's next points mirrored too (what
-    `--side-flip-full` trains on); same_way still scores against the recorded action."""
+    `--side-flip-full` trains on); same_way still scores against the recorded action.
+    `heads`: the checkpoint's layout heads write VISIBLE OBJECTS and GRIPPER POSITION's first
+    point, as the reasoner does with them (agent/reasoner/models/heads.py): the model writes
+    up to the VISIBLE OBJECTS tag, the heads' boxes follow (and the gripper's opening where
+    GRIPPER POSITION comes next), then the model writes the rest; the box figures then score
+    the heads."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -98,6 +103,14 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
+    from agent.reasoner.models.heads import LayoutHeads
+    layout_heads = LayoutHeads.load(ckpt_dir) if heads else None
+    if heads and layout_heads is None:
+        raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
+                         "--box-weight and --point-weight exports them)")
+    if heads and (force_upto or flip_sides):
+        raise ValueError("heads: the heads write the boxes; it does not take force_upto or "
+                         "flip_sides")
     if flip_full and not flip_sides:
         raise ValueError("flip_full: the full flips are a kind of flip_sides; set both")
     if first_steps < 0:
@@ -141,12 +154,19 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             dims = _proprio_dims(model)
             proprio = torch.from_numpy(s.state[list(dims)][None].astype(np.float32)) \
                 if dims else None
-            embeds = model.inputs_embeds(torch.tensor([prompt]),
-                                         preprocess(D.decode_image(s.image_jpeg).copy()), proprio)
-            out = model.llm.generate(inputs_embeds=embeds, max_new_tokens=max_new_tokens,
-                                     attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
-                                     do_sample=False, eos_token_id=tok.eos_token_id,
-                                     pad_token_id=tok.pad_token_id)[0].tolist()
+            pixels = preprocess(D.decode_image(s.image_jpeg).copy())
+            generate = lambda ids, eos: model.llm.generate(  # noqa: E731
+                inputs_embeds=model.inputs_embeds(torch.tensor([ids]), pixels, proprio),
+                max_new_tokens=max_new_tokens, do_sample=False, eos_token_id=eos,
+                attention_mask=torch.ones((1, len(ids) + model.cfg.num_image_tokens),
+                                          dtype=torch.long),
+                pad_token_id=tok.pad_token_id)[0].tolist()
+            if layout_heads is not None:  # the model up to VISIBLE OBJECTS, then the heads'
+                forced = generate(prompt, [enc.tag_id[ecot.VISIBLE], tok.eos_token_id])
+                if forced[-1:] == [enc.tag_id[ecot.VISIBLE]]:
+                    forced += heads_ids(layout_heads.read(model.vision(pixels)[0]), enc)
+                prompt += forced
+            out = generate(prompt, tok.eos_token_id)
             out = forced + out
             k = out.index(action_id) if action_id in out else len(out)
             mine, truth = ecot.parse_trace(tok.decode(out[:k])), ecot.parse_trace(s.reasoning)
@@ -174,6 +194,18 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             "large_found": mean(found["large"]), "same_way": same_way(moves),
             "side_acc": {axis: mean(v) for axis, v in sides.items()},
             "no_action": missing, "n": len(steps)}
+
+
+def heads_ids(layout, enc) -> list[int]:
+    """What follows the VISIBLE OBJECTS tag when the heads write it: the boxes' ids, then, where
+    the checkpoint's order has GRIPPER POSITION next, its tag and the gripper's opening."""
+    from agent.reasoner import ecot
+    ids = enc.tok.encode(" " + layout.visible_text(), add_special_tokens=False)
+    following = enc.order[enc.order.index(ecot.VISIBLE) + 1]
+    if following == ecot.GRIPPER and layout.gripper_prefix():
+        ids += [enc.tag_id[ecot.GRIPPER]] + enc.tok.encode(" " + layout.gripper_prefix(),
+                                                          add_special_tokens=False)
+    return ids
 
 
 def same_way(moves) -> dict[str, float | None]:
@@ -232,7 +264,12 @@ def main(argv=None) -> int:
     p.add_argument("--flip-full", action="store_true",
                    help="with --flip-sides: the gripper's next points mirrored too, as "
                         "--side-flip-full trains")
+    p.add_argument("--heads", action="store_true",
+                   help="with --free: the checkpoint's layout heads write VISIBLE OBJECTS and "
+                        "the gripper's first point, as the reasoner does with them")
     args = p.parse_args(argv)
+    if args.heads and not args.free:
+        p.error("--heads scores the free-running check: add --free")
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
@@ -247,7 +284,8 @@ def main(argv=None) -> int:
                                                 args.max_steps or 48, force_upto=args.force_upto,
                                                 first_steps=args.first_steps,
                                                 flip_sides=args.flip_sides,
-                                                flip_full=args.flip_full)))
+                                                flip_full=args.flip_full,
+                                                heads=args.heads)))
         except ValueError as e:
             p.error(str(e))
     else:

@@ -120,6 +120,9 @@ class PolicyModel:
     random_init: bool = False         # a tiny random checkpoint: step lengths are forced
     proprio_dims: int = 0             # the arm's state it takes with each image (0: none)
     proprio_mean: tuple[float, ...] = ()  # its training data's mean state (a neutral input)
+    # The layout heads' reader (models/heads.py): a 224x224x3 uint8 frame -> its `Layout`;
+    # None: the decoder writes VISIBLE OBJECTS and GRIPPER POSITION itself.
+    read_layout: object = None
 
     @property
     def bos_id(self) -> int:
@@ -142,6 +145,18 @@ class PolicyModel:
                              f"with each image; got {proprio!r}")
         return self.images.add(self.encoder(rgb224, proprio if self.proprio_dims else None),
                                rgb224)
+
+    def written_steps(self, rgb224: np.ndarray) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+        """(whole, opening): what the layout heads write for this frame, as content ids. `whole`:
+        steps written entirely (VISIBLE OBJECTS), no request; `opening`: the first tokens of a
+        step the decoder goes on with (GRIPPER POSITION's `[x, y,`). Both empty without heads."""
+        if self.read_layout is None:
+            return {}, {}
+        lay = self.read_layout(rgb224)
+        enc = lambda text: list(self.tokenizer.encode(" " + text, add_special_tokens=False)) \
+            if text else []  # noqa: E731 (an empty step has no content ids, as trained)
+        opening = {ecot.GRIPPER: enc(lay.gripper_prefix())} if lay.gripper_px else {}
+        return {ecot.VISIBLE: enc(lay.visible_text())}, opening
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

@@ -37,8 +37,10 @@ def layout_of(ckpt: Path) -> str:
 
 
 def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
-                unnorm_key: str = "", quantize: str = "") -> PolicyModel:
-    """The policy in directory `path`; `quantize`: "" | "int8" (CPU dynamic) | "bnb8" (GPU)."""
+                unnorm_key: str = "", quantize: str = "", layout_heads: bool = True) -> PolicyModel:
+    """The policy in directory `path`; `quantize`: "" | "int8" (CPU dynamic) | "bnb8" (GPU);
+    `layout_heads`: a twin checkpoint's layout heads, where it has them, write VISIBLE OBJECTS
+    and the gripper's first point (`PolicyModel.layout`)."""
     offline()
     ckpt = Path(path)
     if not (ckpt / "config.json").is_file():
@@ -46,6 +48,8 @@ def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
                                 "directory (HF layout), `twin` or `tiny`")
     loader = LOADERS[layout_of(ckpt)]
     policy = loader(ckpt, DTYPES[dtype], device, quantize)
+    if not layout_heads:
+        policy.read_layout = None
     stats_file = ckpt / "dataset_statistics.json"
     policy.stats = load_stats(stats_file, unnorm_key) if stats_file.is_file() else None
     policy.tag_ids = tag_token_ids(policy.tokenizer)
@@ -85,12 +89,20 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
         state = None if proprio is None else torch.tensor([proprio], dtype=torch.float32)
         return model.image_embeds(preprocess(rgb, dtype).to(device), state)[0]
 
+    from .heads import LayoutHeads
+    heads = LayoutHeads.load(ckpt)
+
+    def read_layout(rgb: np.ndarray):
+        with torch.no_grad():
+            return heads.read(model.vision(preprocess(rgb, dtype).to(device))[0].cpu())
+
     return PolicyModel(name=ckpt.name, layout="twin", lm=lm, tokenizer=tok,
                        actions=ActionTokenizer(action_vocab_size(tok)), stats=None,
                        num_image_tokens=model.cfg.num_image_tokens, encoder=encoder, ckpt_dir=ckpt,
                        order=twin_order(ckpt), images=table,
                        llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
-                       proprio_mean=model.cfg.proprio_mean)
+                       proprio_mean=model.cfg.proprio_mean,
+                       read_layout=read_layout if heads is not None else None)
 
 
 def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:

@@ -81,6 +81,10 @@ class Ctx:
         self.s, self.obs, self.policy = sched, obs, sched.policy
         image_ids = self.policy.encode_image(obs.rgb224, obs.proprio)
         self.prefix = self.policy.prefix_ids(obs.instruction, image_ids)
+        # The layout heads' steps for this frame (a checkpoint with heads, models/heads.py):
+        # `written` steps take no request and replace any cached content in every prompt;
+        # an `opening` starts its step's request, the decoder going on from it.
+        self.written, self.opening = self.policy.written_steps(obs.rgb224)
 
     def tag_ids(self, tag: str) -> list[int]:
         return list(self.policy.tag_ids[tag])
@@ -91,8 +95,8 @@ class Ctx:
         for t, content in steps:
             if t == tag:
                 break
-            ids += self.tag_ids(t) + content
-        return ids + self.tag_ids(tag)
+            ids += self.tag_ids(t) + self.written.get(t, content)
+        return ids + self.tag_ids(tag) + self.opening.get(tag, [])
 
     def request(self, ids: list[int], tag: str) -> GenRequest:
         if self.s.budget is not None:  # forced length: exactly this many tokens
@@ -100,11 +104,21 @@ class Ctx:
         stops = (self.policy.eos_id,) if tag == ecot.ACTION else self.policy.stop_ids()
         return GenRequest(tuple(ids), NATURAL_CAP_TOKENS[tag], stops, tag)
 
-    def content(self, result: GenResult) -> list[int]:
+    def content(self, result: GenResult, tag: str = "") -> list[int]:
+        """The step's content ids: its opening (if the heads wrote one) and what was generated,
+        the stop id dropped."""
         ids = list(result.ids)
         if ids and self.s.budget is None and ids[-1] in self.policy.stop_ids():
             ids.pop()
-        return ids
+        return self.opening.get(tag, []) + ids
+
+    def written_stats(self, tag: str) -> StepStats:
+        """A step the layout heads wrote: its text, nothing generated."""
+        return StepStats(tag, self.policy.decode(self.written[tag]), extra={"written_by": "heads"})
+
+    def with_written(self, steps: Steps) -> Steps:
+        """`steps` with this frame's written steps in place of their cached content."""
+        return [(t, self.written.get(t, c)) for t, c in steps]
 
     def stats(self, tag: str, result: GenResult, content: list[int]) -> StepStats:
         text = "" if tag == ecot.ACTION else self.policy.decode(content)

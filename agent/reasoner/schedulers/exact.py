@@ -54,10 +54,12 @@ class FastExact(Scheduler):
         req = ctx.request([], tag)
         return req.max_new_tokens, req.stop_ids
 
-    def _gen_step(self, session, ctx: Ctx, tag: str, history: list[int]) -> tuple[list[int], int, int]:
-        """One tag's content, the cache left right after it; (content, forwards, accepted)."""
+    def _gen_step(self, session, ctx: Ctx, tag: str, history: list[int],
+                  skip: int = 0) -> tuple[list[int], int, int]:
+        """One tag's content, the cache left right after it; (content, forwards, accepted).
+        `skip`: the previous content's first tokens that this step was given (an opening)."""
         limit, stops = self._limit(ctx, tag)
-        prev, out, forwards, accepted = self._prev.get(tag, []), [], 0, 0
+        prev, out, forwards, accepted = self._prev.get(tag, [])[skip:], [], 0, 0
         k = self.draft_tokens  # adaptive: full after a full accept, short after a rejection
         while True:
             room = min(limit - len(out) - 1, k)
@@ -84,20 +86,29 @@ class FastExact(Scheduler):
         for k, tag in enumerate(tags):
             n0, t0 = self.engine.tokens_processed(), _now()
             history = [i for _, c in steps for i in c]
-            out, forwards, accepted = self._gen_step(session, ctx, tag, history)
+            if tag in ctx.written:  # the layout heads wrote it: forced, nothing generated
+                session.force(ctx.written[tag] + ctx.tag_ids(tags[k + 1]))
+                steps.append((tag, ctx.written[tag]))
+                stats.append(ctx.written_stats(tag))
+                continue
+            opening = ctx.opening.get(tag, [])
+            if opening:
+                session.force(opening)
+            out, forwards, accepted = self._gen_step(session, ctx, tag, history, len(opening))
+            out = opening + out
             if k + 1 < len(tags):
                 session.force(ctx.tag_ids(tags[k + 1]))
                 steps.append((tag, out))
             stats.append(StepStats(tag, "" if tag == ecot.ACTION else self.policy.decode(out),
-                                   tokens_generated=len(out),
+                                   tokens_generated=len(out) - len(opening),
                                    tokens_processed=self.engine.tokens_processed() - n0,
                                    ms=(_now() - t0) / 1e6, cache_hit_tokens=0,
                                    extra={"forwards": forwards, "draft_accepted": accepted}))
         self._prev = dict(steps)
         self._prev[ecot.ACTION] = out
-        accepted = sum(s.extra["draft_accepted"] for s in stats)
+        accepted = sum(s.extra.get("draft_accepted", 0) for s in stats)
         return action_of(self.policy, out), steps, stats, {
-            "forwards": sum(s.extra["forwards"] for s in stats),
+            "forwards": sum(s.extra.get("forwards", 0) for s in stats),
             "draft_accept_rate": accepted / max(1, sum(s.tokens_generated for s in stats))}
 
 

@@ -57,8 +57,9 @@ class Fast(Scheduler):
         if not self._prev:
             steps = run_steps(ctx, self.order, [], stats)
             action = run_action(ctx, steps, stats)
-        else:
-            tags = list(self.order) + [ecot.ACTION]
+        else:  # the layout heads' steps (ctx.written) need no request
+            asked = [t for t in self.order if t not in ctx.written]
+            tags = asked + [ecot.ACTION]
             if self.warm and ctx.s.engine.admits_in_order:
                 # The ACTION prompt, of which every other is a prefix, admitted first warms the
                 # cache for the rest of the same submission.
@@ -69,11 +70,16 @@ class Fast(Scheduler):
                     warm_prefix(ctx, self._prev)
                 futs = fan_out(ctx, self._prev, tags)
             results = [f.result() for f in futs]  # synchronise
+            got = dict(zip(asked, results))
             steps = []
-            for tag, res in zip(self.order, results):
-                content = ctx.content(res)
+            for tag in self.order:
+                if tag in ctx.written:
+                    steps.append((tag, ctx.written[tag]))
+                    stats.append(ctx.written_stats(tag))
+                    continue
+                content = ctx.content(got[tag], tag)
                 steps.append((tag, content))
-                stats.append(ctx.stats(tag, res, content))
+                stats.append(ctx.stats(tag, got[tag], content))
             stats.append(ctx.stats(ecot.ACTION, results[-1], results[-1].ids))
             action = action_of(self.policy, results[-1].ids)
         self._prev = steps
@@ -106,11 +112,12 @@ class FastAsync(Scheduler):
         with self._lock:
             self._cache, self._epoch = [], self._epoch + 1
 
-    def _update(self, i: int, ctx: Ctx, epoch: int, fut) -> None:
-        content = ctx.content(fut.result()) if fut.exception() is None else None
+    def _update(self, tag: str, ctx: Ctx, epoch: int, fut) -> None:
+        content = ctx.content(fut.result(), tag) if fut.exception() is None else None
         with self._lock:
-            if epoch == self._epoch and content is not None and i < len(self._cache):
-                self._cache[i] = (self._cache[i][0], content)
+            i = next((k for k, (t, _) in enumerate(self._cache) if t == tag), None)
+            if epoch == self._epoch and content is not None and i is not None:
+                self._cache[i] = (tag, content)
             self._inflight -= 1
             if self._inflight == 0:
                 self.refreshes += 1
@@ -119,10 +126,13 @@ class FastAsync(Scheduler):
         """Starts the N reasoning requests on this frame unless a refresh is in flight."""
         if not idle:
             return
+        tags = [t for t in self.order if t not in ctx.written]  # the heads' need no request
         with self._lock:
-            self._inflight, self._refresh_t0 = len(self.order), time.monotonic()
-        for i, fut in enumerate(fan_out(ctx, cache, self.order)):
-            fut.add_done_callback(lambda f, i=i: self._update(i, ctx, epoch, f))
+            self._inflight, self._refresh_t0 = len(tags), time.monotonic()
+            if epoch == self._epoch:
+                self._cache = ctx.with_written(self._cache)
+        for tag, fut in zip(tags, fan_out(ctx, cache, tags)):
+            fut.add_done_callback(lambda f, tag=tag: self._update(tag, ctx, epoch, f))
 
     def _step(self, ctx: Ctx):
         stats: list = []
@@ -143,7 +153,7 @@ class FastAsync(Scheduler):
         if self.action_first:  # the reasoning prompts are prefixes of the action's: cache hits
             self._refresh(ctx, cache, epoch, idle)
         stats.append(ctx.stats(ecot.ACTION, res, res.ids))
-        return action_of(self.policy, res.ids), cache, stats, {"refreshing": True,
+        return action_of(self.policy, res.ids), ctx.with_written(cache), stats, {"refreshing": True,
                                                                 "refresh_started": idle}
 
     def drain(self, timeout_s: float = 30.0) -> None:

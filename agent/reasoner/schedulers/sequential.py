@@ -18,11 +18,15 @@ def run_steps(ctx: Ctx, tags, steps: Steps, stats: list, keep: dict | None = Non
     """Generates `tags` in order after `steps`; a tag in `keep` reuses that content instead."""
     steps = list(steps)
     for tag in tags:
+        if tag in ctx.written:  # the layout heads wrote it for this frame
+            steps.append((tag, ctx.written[tag]))
+            stats.append(ctx.written_stats(tag))
+            continue
         if keep is not None and tag in keep:
             steps.append((tag, keep[tag]))
             continue
         res = ctx.s.engine.generate([ctx.request(ctx.ids_upto(steps, tag), tag)])[0]
-        content = ctx.content(res)
+        content = ctx.content(res, tag)
         steps.append((tag, content))
         stats.append(ctx.stats(tag, res, content))
     return steps

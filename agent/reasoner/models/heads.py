@@ -1,0 +1,149 @@
+"""The layout heads: VISIBLE OBJECTS and the gripper's pixel read off the vision tower's tokens
+by three linear heads, instead of written by the decoder.
+
+The decoder learns each seen layout's boxes rather than reading them off the tower (docs/
+training.md, session 23), while the tower's own linear point head places them on new layouts to
+~2 px. A checkpoint that ships `heads.safetensors` (written by the trainer from its auxiliary
+heads, agent/training/aux.py) can have the reasoner write those numbers from the heads:
+
+- the box head: per image token, which object class's box covers that patch (the smallest one),
+  or the gripper's pixel, or none;
+- the point head: per token and class, that class's box centre (or the gripper's pixel) from
+  the token's centre, in cells;
+- the extent head: per token and class, that box's half width and height, in cells.
+
+`LayoutHeads.read` turns one frame's tokens into a `Layout`: each class's patches vote for a
+centre (patch centre + offset); votes within `MERGE_PX` are one object (two red cubes are two),
+its box the centre +- the median extent. The gripper is the patch most sure of the gripper class.
+Boxes and points are in the 256 x 256 label frame, as the traces' (sim_twin/annotate.py).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+HEADS_FILE = "heads.safetensors"
+LABEL_PX = 256       # the traces' pixel frame
+MERGE_PX = 10.0      # a class's centre votes closer than this are one object
+GRIPPER_CLASS = "the gripper"  # the box head's class for the TCP's pixel (last of `classes`)
+
+
+@dataclass(frozen=True)
+class Layout:
+    objects: tuple[tuple[str, tuple[int, int, int, int]], ...]  # (name, (x1, y1, x2, y2)) px
+    gripper_px: tuple[int, int] | None                          # the TCP's pixel (x, y)
+
+    def visible_text(self) -> str:
+        """VISIBLE OBJECTS' content, as the traces write it: `a bowl [x1, y1, x2, y2], ...`."""
+        return ", ".join(f"{name} [{', '.join(str(v) for v in box)}]" for name, box in self.objects)
+
+    def gripper_prefix(self) -> str:
+        """GRIPPER POSITION's first point, the opening of its list: `[x, y,` (the decoder
+        writes the path's next points after it: ` x2, y2, ...]`; the byte-level BPE has the
+        space on the next number, so this is a token prefix of the whole list); empty when
+        the gripper was not seen."""
+        if self.gripper_px is None:
+            return ""
+        return f"[{self.gripper_px[0]}, {self.gripper_px[1]},"
+
+
+class LayoutHeads(nn.Module):
+    def __init__(self, width: int, classes: list[str], grid: int):
+        super().__init__()
+        if not classes or classes[-1] != GRIPPER_CLASS:
+            raise ValueError(f"layout heads: the last class must be {GRIPPER_CLASS!r}, got "
+                             f"{classes[-1:]!r}")
+        self.classes, self.grid = list(classes), int(grid)
+        k = len(classes)
+        self.box = nn.Linear(width, k + 1)
+        self.points = nn.Linear(width, 2 * k)
+        self.extent = nn.Linear(width, 2 * k)
+
+    @property
+    def cell_px(self) -> float:
+        return LABEL_PX / self.grid
+
+    @torch.no_grad()
+    def read(self, tokens: torch.Tensor) -> Layout:
+        """One frame's tower tokens [P, width] (P = grid * grid, row-major) -> its `Layout`."""
+        if tokens.dim() != 2 or tokens.shape[0] != self.grid ** 2:
+            raise ValueError(f"layout heads: tokens {tuple(tokens.shape)}, expected "
+                             f"[{self.grid ** 2}, width]")
+        tokens = tokens.float()
+        prob = self.box(tokens).softmax(-1).numpy()             # [P, K + 1]
+        pts = self.points(tokens).reshape(len(tokens), -1, 2).numpy()
+        ext = self.extent(tokens).reshape(len(tokens), -1, 2).numpy()
+        rows, cols = np.divmod(np.arange(len(tokens)), self.grid)
+        centres = np.stack([(cols + 0.5), (rows + 0.5)], 1) * self.cell_px
+        label = prob.argmax(-1)
+        objects = []
+        for c, name in enumerate(self.classes[:-1], start=1):
+            seeds = np.flatnonzero(label == c)
+            seeds = seeds[np.argsort(-prob[seeds, c])]
+            groups: list[list[int]] = []
+            for p in seeds:  # greedy: the surest patch first
+                vote = centres[p] + pts[p, c - 1] * self.cell_px
+                for g in groups:
+                    if np.hypot(*(vote - (centres[g[0]] + pts[g[0], c - 1] * self.cell_px))) < MERGE_PX:
+                        g.append(p)
+                        break
+                else:
+                    groups.append([p])
+            for g in groups:
+                xy = np.mean(centres[g] + pts[g, c - 1] * self.cell_px, 0)
+                half = np.maximum(np.median(ext[g, c - 1], 0) * self.cell_px, 1.0)
+                box = np.clip(np.round([*(xy - half), *(xy + half)]), 0, LABEL_PX - 1).astype(int)
+                objects.append((name, tuple(int(v) for v in box)))
+        g_cls = len(self.classes)
+        p = int(prob[:, g_cls].argmax())
+        grip = np.clip(np.round(centres[p] + pts[p, g_cls - 1] * self.cell_px), 0, LABEL_PX - 1)
+        return Layout(tuple(objects), (int(grip[0]), int(grip[1])))
+
+    # -- persistence ------------------------------------------------------------------------
+
+    def save(self, ckpt_dir: str | Path, order: list[str] | None = None) -> None:
+        """Writes `heads.safetensors` and config.json's "heads" entry into a checkpoint.
+        `order`: the object classes in the order the traces list them (the decoder was trained
+        on that order; `Layout.objects` is sorted by it)."""
+        from safetensors.torch import save_file
+        d = Path(ckpt_dir)
+        save_file({k: v.detach().contiguous().float() for k, v in self.state_dict().items()},
+                  str(d / HEADS_FILE))
+        meta = json.loads((d / "config.json").read_text())
+        meta["heads"] = {"classes": self.classes, "grid": self.grid,
+                         "width": int(self.box.in_features),
+                         "order": list(order or self.classes[:-1])}
+        (d / "config.json").write_text(json.dumps(meta, indent=2))
+
+    @classmethod
+    def load(cls, ckpt_dir: str | Path) -> "OrderedHeads | None":
+        """The checkpoint's layout heads, or None where it has none."""
+        from safetensors.torch import load_file
+        d = Path(ckpt_dir)
+        meta = json.loads((d / "config.json").read_text()).get("heads")
+        if meta is None:
+            return None
+        if not (d / HEADS_FILE).is_file():
+            raise ValueError(f"{d}: config.json names layout heads, but {HEADS_FILE} is missing")
+        heads = cls(meta["width"], meta["classes"], meta["grid"])
+        heads.load_state_dict(load_file(str(d / HEADS_FILE)))
+        return OrderedHeads(heads.eval(), meta.get("order", meta["classes"][:-1]))
+
+
+class OrderedHeads:
+    """Layout heads with the traces' listing order: what the reasoner and the checks use."""
+
+    def __init__(self, heads: LayoutHeads, order: list[str]):
+        self.heads, self.rank = heads, {n: i for i, n in enumerate(order)}
+
+    def read(self, tokens: torch.Tensor) -> Layout:
+        lay = self.heads.read(tokens)
+        objects = sorted(lay.objects, key=lambda nb: (self.rank.get(nb[0], len(self.rank)),
+                                                      nb[1][0]))
+        return Layout(tuple(objects), lay.gripper_px)

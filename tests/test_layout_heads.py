@@ -1,0 +1,93 @@
+"""The layout heads (agent/reasoner/models/heads.py): VISIBLE OBJECTS and the gripper's pixel
+read off the tower's tokens, and written as the traces write them."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agent.reasoner import ecot
+from agent.reasoner.models.heads import Layout, LayoutHeads, OrderedHeads
+
+CLASSES = ["a bowl", "a red cube", "the gripper"]
+GRID = 4                      # 64 px cells
+K = len(CLASSES)
+WIDTH = (K + 1) + 2 * K + 2 * K
+
+
+def _identity_heads() -> LayoutHeads:
+    """Heads whose outputs are slices of the token: [box logits | offsets | extents]."""
+    heads = LayoutHeads(WIDTH, CLASSES, GRID)
+    with torch.no_grad():
+        for lin, start in ((heads.box, 0), (heads.points, K + 1), (heads.extent, 3 * K + 1)):
+            lin.weight.zero_()
+            lin.bias.zero_()
+            for i in range(lin.out_features):
+                lin.weight[i, start + i] = 1.0
+    return heads
+
+
+def _tokens(marks) -> torch.Tensor:
+    """marks: {patch: (class 1..K, (centre x, y) px, (half w, h) px)} -> [P, WIDTH] tokens
+    whose heads say so (class logit 10, the rest 0)."""
+    cell = 256 / GRID
+    t = torch.zeros(GRID * GRID, WIDTH)
+    t[:, 0] = 5.0  # "nothing" wherever no class is marked
+    for p, (c, (x, y), (hw, hh)) in marks.items():
+        row, col = divmod(p, GRID)
+        t[p, c] = 10.0
+        t[p, K + 1 + 2 * (c - 1):K + 3 + 2 * (c - 1)] = torch.tensor(
+            [x / cell - (col + 0.5), y / cell - (row + 0.5)])
+        t[p, 3 * K + 1 + 2 * (c - 1):3 * K + 3 + 2 * (c - 1)] = torch.tensor([hw / cell, hh / cell])
+    return t
+
+
+def test_read_votes_merges_a_class_patches_and_keeps_two_objects_of_one_name_apart():
+    heads = _identity_heads()
+    marks = {5: (1, (128, 128), (40, 30)), 6: (1, (129, 127), (42, 30)),   # one bowl, 2 patches
+             9: (1, (127, 129), (40, 31)), 10: (1, (128, 128), (40, 30)),
+             0: (2, (20, 30), (5, 6)), 3: (2, (230, 40), (5, 6)),           # two red cubes
+             13: (3, (90, 220), (0, 0))}                                     # the gripper
+    lay = heads.read(_tokens(marks))
+    bowls = [b for n, b in lay.objects if n == "a bowl"]
+    cubes = sorted(b for n, b in lay.objects if n == "a red cube")
+    assert bowls == [(88, 98, 168, 158)]          # centre (128, 128), median half (40, 30)
+    assert cubes == [(15, 24, 25, 36), (225, 34, 235, 46)]
+    assert lay.gripper_px == (90, 220)
+
+
+def test_layout_text_parses_back_and_the_gripper_prefix_is_a_token_prefix():
+    """What the heads write is read back by the trace's own parsers, and the gripper's opening
+    encodes to the first tokens of the full list (the decoder continues it as trained)."""
+    from transformers import PreTrainedTokenizerFast
+    lay = Layout((("a bowl", (88, 98, 168, 158)), ("a red cube", (15, 24, 25, 36))), (90, 220))
+    assert ecot.parse_boxes(lay.visible_text()) == list(lay.objects)
+    full = "[90, 220, 91, 224, 93, 228, 95, 231, 97, 235]"
+    assert ecot.parse_gripper(lay.gripper_prefix() + full[len("[90, 220,"):])[0] == (90, 220)
+    ckpt = Path(__file__).resolve().parents[1] / "agent" / "reasoner" / "checkpoints" / "twin-v1"
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
+    pre = tok.encode(" " + lay.gripper_prefix(), add_special_tokens=False)
+    assert tok.encode(" " + full, add_special_tokens=False)[:len(pre)] == pre
+    assert Layout((), None).gripper_prefix() == "" and Layout((), None).visible_text() == ""
+
+
+def test_heads_save_load_round_trip_and_the_listing_order(tmp_path):
+    import json
+    heads = _identity_heads()
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "ecot-twin"}))
+    heads.save(tmp_path, order=["a red cube", "a bowl"])
+    back = LayoutHeads.load(tmp_path)
+    assert isinstance(back, OrderedHeads)
+    marks = {0: (2, (20, 30), (5, 6)), 10: (1, (160, 160), (40, 30)), 15: (3, (250, 250), (0, 0))}
+    lay = back.read(_tokens(marks))
+    assert [n for n, _ in lay.objects] == ["a red cube", "a bowl"]  # the saved order
+    assert lay == Layout(tuple(sorted(heads.read(_tokens(marks)).objects, reverse=True)),
+                         (250, 250))
+    (tmp_path / "heads.safetensors").unlink()
+    with pytest.raises(ValueError, match="heads.safetensors is missing"):
+        LayoutHeads.load(tmp_path)
+    with pytest.raises(ValueError, match="last class"):
+        LayoutHeads(WIDTH, ["a bowl"], GRID)
+    with pytest.raises(ValueError, match="expected"):
+        heads.read(torch.zeros(9, WIDTH))

@@ -1,0 +1,108 @@
+"""The layout heads in the reasoner: every mode takes VISIBLE OBJECTS from the heads (no request
+for it) and starts GRIPPER POSITION with their point, on the real transformers engine."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from agent.reasoner import ecot  # noqa: E402
+from agent.reasoner.checkpoints import tiny_checkpoint  # noqa: E402
+from agent.reasoner.engines import make_engine  # noqa: E402
+from agent.reasoner.models.heads import Layout, LayoutHeads  # noqa: E402
+from agent.reasoner.models.load import load_policy  # noqa: E402
+from agent.reasoner.schedulers import SCHEDULERS, Observation, make_scheduler  # noqa: E402
+
+from test_reasoner_schedulers import INSTRUCTION, SHORT, frames, spied  # noqa: E402
+
+
+def _layout(rgb):
+    """A stand-in reader (the scheduler seam is under test, not the heads): the frame's red
+    block's column as a cube's box, the gripper above it."""
+    red = np.flatnonzero((rgb[..., 0] == 220).any(0))
+    x = int(red.mean() * 256 / 224) if red.size else 0
+    return Layout((("a bowl", (20, 30, 60, 70)), ("a red cube", (x - 5, 120, x + 5, 130))),
+                  (x, 40))
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    p = load_policy(tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt"))
+    p.read_layout = _layout
+    return p
+
+
+@pytest.fixture(scope="module")
+def engine(policy):
+    eng = make_engine("transformers", policy)
+    yield eng
+    eng.close()
+
+
+def _check(policy, frame, d):
+    written, opening = policy.written_steps(frame)
+    steps = dict(d.steps)
+    assert steps[ecot.VISIBLE] == written[ecot.VISIBLE]
+    assert ecot.parse_boxes(policy.decode(steps[ecot.VISIBLE])) == list(_layout(frame).objects)
+    if any(s.tag == ecot.GRIPPER for s in d.stats):  # written on this frame (not a cached one)
+        assert steps[ecot.GRIPPER][:len(opening[ecot.GRIPPER])] == opening[ecot.GRIPPER]
+
+
+@pytest.mark.parametrize("mode", sorted(m for m in SCHEDULERS if not SCHEDULERS[m].quantize))
+def test_every_mode_writes_the_heads_steps_and_asks_nothing_for_them(mode, engine, policy):
+    sched = make_scheduler(mode, engine, SHORT)
+    fs = frames(3)
+    vis = policy.tag_ids[ecot.VISIBLE][0]
+    with spied(engine) as calls:
+        ds = [sched.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
+        if hasattr(sched, "drain"):
+            sched.drain()
+    for f, d in zip(fs, ds):
+        _check(policy, f, d)  # fast-async: the cached trace with this frame's heads' steps
+        assert len(d.action_ids) == 7
+    asked = [r for c in calls for r in c]
+    assert asked or mode == "fast-exact"  # it drives a greedy session, no requests
+    assert not any(r.prompt_ids[-1] == vis for r in asked)
+    grip = policy.tag_ids[ecot.GRIPPER][0]
+    for r in asked:  # every prompt holds the heads' boxes of its frame, never a generated list
+        if vis in r.prompt_ids:
+            after = policy.decode(r.prompt_ids[r.prompt_ids.index(vis) + 1:])
+            assert after.startswith("a bowl [20, 30, 60, 70], a red cube [")
+        if r.tag == ecot.GRIPPER:
+            assert grip in r.prompt_ids and r.prompt_ids[-1] != grip  # the opening follows
+    sched.close()
+
+
+@pytest.mark.parametrize("budget", [SHORT, None], ids=["forced", "natural"])
+def test_fast_exact_still_reproduces_ecot_with_heads(engine, budget):
+    fs = frames(3)
+    ref, got = (make_scheduler(m, engine, budget) for m in ("ecot", "fast-exact"))
+    ref_d = [ref.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
+    got_d = [got.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
+    for a, b in zip(ref_d, got_d):
+        assert a.steps == b.steps and a.action_ids == b.action_ids
+
+
+def test_a_checkpoint_with_heads_loads_its_reader_unless_told_not_to(tmp_path):
+    import torch
+    src = tiny_checkpoint("twin", tmp_path / "cache")
+    ckpt = tmp_path / "with-heads"
+    shutil.copytree(src, ckpt)
+    twin = json.loads((ckpt / "config.json").read_text())["twin"]
+    grid = twin["image_size_px"] // twin["patch_px"]
+    heads = LayoutHeads(twin["vision_width"], ["a bowl", "the gripper"], grid)
+    with torch.no_grad():
+        heads.box.bias.copy_(torch.tensor([0.0, 50.0, 0.0]))  # every patch: the bowl
+        heads.extent.bias.fill_(0.25)
+    heads.save(ckpt)
+    p = load_policy(ckpt)
+    lay = p.read_layout(frames(1)[0])
+    assert lay.objects and all(n == "a bowl" for n, _ in lay.objects) and lay.gripper_px
+    written, opening = p.written_steps(frames(1)[0])
+    assert p.decode(written[ecot.VISIBLE]).startswith("a bowl [")
+    assert p.decode(opening[ecot.GRIPPER]) == lay.gripper_prefix()
+    assert load_policy(ckpt, layout_heads=False).read_layout is None
+    assert load_policy(src).written_steps(frames(1)[0]) == ({}, {})
