@@ -13,14 +13,17 @@ from agent.reasoner.models.heads import Layout, LayoutHeads, OrderedHeads
 CLASSES = ["a bowl", "a red cube", "the gripper"]
 GRID = 4                      # 64 px cells
 K = len(CLASSES)
-WIDTH = (K + 1) + 2 * K + 2 * K
+WIDTH = (K + 1) + 2 * K + 2 * K + K
+NEAR = 5 * K + 1  # where the near logits start in a token
 
 
-def _identity_heads() -> LayoutHeads:
-    """Heads whose outputs are slices of the token: [box logits | offsets | extents]."""
-    heads = LayoutHeads(WIDTH, CLASSES, GRID)
+def _identity_heads(near: bool = True) -> LayoutHeads:
+    """Heads whose outputs are slices of the token: [box logits | offsets | extents | near]."""
+    heads = LayoutHeads(WIDTH, CLASSES, GRID, near=near)
+    parts = [(heads.box, 0), (heads.points, K + 1), (heads.extent, 3 * K + 1)]
+    parts += [(heads.near, NEAR)] if near else []
     with torch.no_grad():
-        for lin, start in ((heads.box, 0), (heads.points, K + 1), (heads.extent, 3 * K + 1)):
+        for lin, start in parts:
             lin.weight.zero_()
             lin.bias.zero_()
             for i in range(lin.out_features):
@@ -28,15 +31,19 @@ def _identity_heads() -> LayoutHeads:
     return heads
 
 
-def _tokens(marks) -> torch.Tensor:
+def _tokens(marks, near=None) -> torch.Tensor:
     """marks: {patch: (class 1..K, (centre x, y) px, (half w, h) px)} -> [P, WIDTH] tokens
-    whose heads say so (class logit 10, the rest 0)."""
+    whose heads say so (class logit 10, the rest 0; near logit +10 for the marked class, -10
+    for the others); near: more {patch: (class, centre, half)} only the near head says."""
     cell = 256 / GRID
     t = torch.zeros(GRID * GRID, WIDTH)
     t[:, 0] = 5.0  # "nothing" wherever no class is marked
-    for p, (c, (x, y), (hw, hh)) in marks.items():
-        row, col = divmod(p, GRID)
+    t[:, NEAR:] = -10.0
+    for p, (c, _, _) in marks.items():
         t[p, c] = 10.0
+    for p, (c, (x, y), (hw, hh)) in [*marks.items(), *(near or {}).items()]:
+        row, col = divmod(p, GRID)
+        t[p, NEAR + c - 1] = 10.0
         t[p, K + 1 + 2 * (c - 1):K + 3 + 2 * (c - 1)] = torch.tensor(
             [x / cell - (col + 0.5), y / cell - (row + 0.5)])
         t[p, 3 * K + 1 + 2 * (c - 1):3 * K + 3 + 2 * (c - 1)] = torch.tensor([hw / cell, hh / cell])
@@ -55,6 +62,30 @@ def test_read_votes_merges_a_class_patches_and_keeps_two_objects_of_one_name_apa
     assert bowls == [(88, 98, 168, 158)]          # centre (128, 128), median half (40, 30)
     assert cubes == [(15, 24, 25, 36), (225, 34, 235, 46)]
     assert lay.gripper_px == (90, 220)
+
+
+def test_the_near_head_sees_two_classes_in_one_patch_where_the_box_head_names_one():
+    """A red cube in patches 5 and 6, and a bowl's centre near them too: the box head names the
+    cube there, the near head both; without the near head (heads exported before it) the bowl
+    is lost. A near-only group needs NEAR_WEIGHT (three sure patches here, one is not enough),
+    and one within SUPPRESS_PX of a kept object of its name is the same object, placed worse."""
+    marks = {5: (2, (100, 100), (5, 5)), 6: (2, (100, 100), (5, 5)), 13: (3, (90, 220), (0, 0))}
+    bowl = {5: (1, (110, 110), (30, 30)), 6: (1, (111, 110), (30, 30)),
+            9: (1, (110, 111), (30, 30))}
+    lay = _identity_heads().read(_tokens(marks, bowl))
+    assert sorted(n for n, _ in lay.objects) == ["a bowl", "a red cube"]
+    plain = _identity_heads(near=False).read(_tokens(marks, bowl))
+    assert [n for n, _ in plain.objects] == ["a red cube"] and plain.gripper_px == (90, 220)
+    one = _identity_heads().read(_tokens(marks, {5: bowl[5]}))
+    assert [n for n, _ in one.objects] == ["a red cube"]           # one patch: too little
+    twice = {9: (2, (120, 100), (5, 5)), 10: (2, (121, 100), (5, 5)),  # 20 px off the cube
+             1: (2, (120, 101), (5, 5))}
+    lay = _identity_heads().read(_tokens(marks, twice))
+    assert [n for n, _ in lay.objects] == ["a red cube"]
+    far = {15: (2, (230, 230), (5, 5)), 14: (2, (231, 230), (5, 5)),  # another cube
+           11: (2, (230, 231), (5, 5))}
+    lay = _identity_heads().read(_tokens(marks, far))
+    assert sorted(b for n, b in lay.objects) == [(95, 95, 105, 105), (225, 225, 235, 235)]
 
 
 def test_layout_text_parses_back_and_the_gripper_prefix_is_a_token_prefix():

@@ -7,6 +7,7 @@ import io
 import json
 import random
 import re
+import shutil
 from argparse import Namespace
 
 import numpy as np
@@ -646,29 +647,91 @@ def test_free_running_check_forces_the_demonstrated_trace_up_to_a_tag(tiny_data,
         free_running_error(ckpt, str(tiny_data), [0], first_steps=-1)
 
 
-def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):
-    """`flip_sides`: only the steps that flip are scored (not the episode with two red
-    cubes), each against its flipped trace: forced up to MOVE REASONING (the flipped side
-    written in), the sideways side is the flipped one on every step. The boxes must be given
-    (only they may be: the model then writes the gripper's points)."""
+def _trace_data(root, traces, n: int = 3):
+    """One 3-step episode per trace (each step with that trace), black frames."""
     from sim_twin.dataset import DatasetWriter, EpisodeData
-    from agent.training.cli import run
-    from agent.training.metrics import free_running_error
-    root = tmp_path / "flip"
-    two_cubes = _FLIP_TRACE.replace("a bowl [60, 100, 90, 130]", "a red cube [60, 100, 70, 110]")
     w = DatasetWriter(root, "twin_demos", fps=5, width=64, height=48,
                       tasks=["put the red cube in the bowl"])
-    for e in range(2):
-        n = 3
+    for e, trace in enumerate(traces):
         act = np.zeros((n, 7), np.float32)
         w.write(EpisodeData(
             task="twin-goal/t0", instruction="put the red cube in the bowl", seed=e,
             images_jpeg=[_jpeg(np.zeros((48, 64, 3), np.uint8))] * n,
             images_224_jpeg=[_jpeg(np.zeros((224, 224, 3), np.uint8))] * n,
             state=np.zeros((n, 7), np.float32), action=act, action_executed=act,
-            reasoning=[_FLIP_TRACE if e == 0 else two_cubes] * n, phase=["approach"] * n,
-            image_stats={},
+            reasoning=[trace] * n, phase=["approach"] * n, image_stats={},
             extra={"suite": "twin-goal"}))
+    return root
+
+
+def test_the_free_running_check_lets_the_layout_heads_write_the_boxes(tmp_path, monkeypatch):
+    """`heads`: the model writes up to the VISIBLE OBJECTS tag, then the heads' boxes (and, in
+    the gripper-first order, GRIPPER POSITION's tag and opening) follow, so the box figures are
+    the heads'. The heads here are a stand-in that reads the demonstration's layout, and the
+    model is made to open VISIBLE OBJECTS at once (it is barely trained)."""
+    from agent.reasoner.models import heads as H
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.training.cli import run
+    from agent.training.data import Encoder
+    from agent.training.metrics import free_running_error, heads_error, heads_ids
+    root = _trace_data(tmp_path / "d", [_FLIP_TRACE])
+    aux = dict(box_weight=0.5, point_weight=1.0)
+    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", **aux)) == 0
+    ckpt = str(tmp_path / "m" / "export")
+    truth = H.Layout(tuple(ecot.parse_boxes(ecot.parse_trace(_FLIP_TRACE).get(ecot.VISIBLE))),
+                     (120, 90))
+    monkeypatch.setattr(H.OrderedHeads, "read", lambda self, tokens: truth)
+    load, calls = TwinPolicy.load, []
+
+    def opening_at_once(*a, **kw):
+        model = load(*a, **kw)
+        generate = model.llm.generate
+
+        def gen(**g):
+            calls.append(g["inputs_embeds"].shape[1])
+            eos = g["eos_token_id"]
+            if isinstance(eos, list) and len(eos) == 2:  # the first stage: up to VISIBLE
+                return torch.tensor([[eos[0]]])
+            return generate(**g)
+        model.llm.generate = gen
+        return model
+    import torch
+    monkeypatch.setattr(TwinPolicy, "load", opening_at_once)
+    got = free_running_error(ckpt, str(root), [0], max_steps=2, max_new_tokens=4, heads=True)
+    assert got["boxes_scored"] == 2 and got["box_px"] == 0.0 and got["large_found"] == 1.0
+    alone = heads_error(ckpt, str(root), [0], max_steps=2)  # the heads without the decoder
+    assert alone == {"small_found": 1.0, "large_found": 1.0, "extra": 0.0, "box_px": 0.0,
+                     "gripper_px": 0.0, "same_names": 1.0, "n": 2}
+    from transformers import PreTrainedTokenizerFast
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
+    enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
+    ids = heads_ids(truth, enc)
+    assert calls[1] - calls[0] == 1 + len(ids)  # the tag, then the heads' ids
+    assert tok.decode(ids).strip().startswith("a bowl [60, 100, 90, 130], a red cube")
+    assert tok.decode(ids).strip().endswith("GRIPPER POSITION: [120, 90,")
+    assert heads_ids(truth, Encoder(tok, ecot.BRIDGE_ORDER)) == \
+        tok.encode(" " + truth.visible_text(), add_special_tokens=False)  # no gripper next
+    bare = tmp_path / "bare"
+    shutil.copytree(ckpt, bare)
+    meta = json.loads((bare / "config.json").read_text())
+    del meta["heads"]
+    (bare / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="no layout heads"):
+        free_running_error(str(bare), str(root), [0], heads=True)
+    with pytest.raises(ValueError, match="force_upto"):
+        free_running_error(ckpt, str(root), [0], heads=True, force_upto=ecot.SUBTASK)
+
+
+def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):
+    """`flip_sides`: only the steps that flip are scored (not the episode with two red
+    cubes), each against its flipped trace: forced up to MOVE REASONING (the flipped side
+    written in), the sideways side is the flipped one on every step. The boxes must be given
+    (only they may be: the model then writes the gripper's points)."""
+    from agent.training.cli import run
+    from agent.training.metrics import free_running_error
+    root = tmp_path / "flip"
+    two_cubes = _FLIP_TRACE.replace("a bowl [60, 100, 90, 130]", "a red cube [60, 100, 70, 110]")
+    _trace_data(root, [_FLIP_TRACE, two_cubes])
     assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", side_flip=0.5,
                      side_flip_full=True)) == 0
     ckpt = str(tmp_path / "m" / "export")
@@ -852,10 +915,18 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
     assert "image_pos" in again.init_parts and torch.equal(again.model.image_pos, dec.image_pos)
     _refused(capsys, _args(tiny_data, tmp_path / "e", steps=1, vision_only=True),
              "auxiliary heads alone")
-    _refused(capsys, _args(tiny_data, tmp_path / "f", steps=1, vision_only=True,
-                           freeze_vision=True, **aux), "nothing would train")
+    # --vision-only with --freeze-vision: the heads alone on the fixed tower, from its
+    # exported heads (the near head too, here); the tower and decoder stay as they were.
+    assert run(_args(tiny_data, tmp_path / "f", steps=3, vision_only=True, freeze_vision=True,
+                     init_from=str(tmp_path / "vis" / "export"), **aux)) == 0
+    again_vis = TwinPolicy.load(tmp_path / "f" / "export")
+    for (k, a), b in zip(vis.state_dict().items(), again_vis.state_dict().values()):
+        assert torch.equal(a, b), k
+    moved = LayoutHeads.load(tmp_path / "f" / "export").heads.state_dict()
+    start = heads.heads.state_dict()
+    assert moved.keys() == start.keys() and any(not torch.equal(moved[k], start[k]) for k in start)
     _refused(capsys, _args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True,
-                           box_weight=0.5), "stays fixed")
+                           box_weight=0.5), "fixed tower")
     # a tower that --init-from cannot give (another stem, or no checkpoint) would be frozen
     # random: session 12's decoder run trained on one unnoticed
     _refused(capsys, _args(tiny_data, tmp_path / "i", steps=1, freeze_vision=True,

@@ -52,12 +52,16 @@ class AuxHeads(torch.nn.Module):
         self.state = torch.nn.Linear(n_tokens * width, len(STATE_DIMS)) if state else None
         self.points = torch.nn.Linear(width, 2 * n_box_classes) if points and n_box_classes else None
         self.extent = torch.nn.Linear(width, 2 * n_box_classes) if self.points is not None else None
+        # Per token and class: is that class's point within a cell (the point mask)? Several at
+        # once, where the box head names one class a patch: two cubes in one cell are both seen.
+        self.near = torch.nn.Linear(width, n_box_classes) if self.points is not None else None
 
     def losses(self, tokens: torch.Tensor, batch: dict) -> dict[str, torch.Tensor | float]:
         """{"box_loss", "box_acc" (on the patches that hold something), "point_loss" (the
-        offsets' and the extents'), "point_px" (the mean error of an offset, in the labels'
-        pixels), "extent_px" (of a half size), "state_loss" (mean squared error in standard
-        deviations)} for the heads there are."""
+        offsets', the extents' and the near head's), "point_px" (the mean error of an offset,
+        in the labels' pixels), "extent_px" (of a half size), "near_recall" / "near_false" (the
+        near head's share of the points' patches it marks, and of the others), "state_loss"
+        (mean squared error in standard deviations)} for the heads there are."""
         tokens = tokens.float()
         out: dict = {}
         if self.box is not None:
@@ -81,6 +85,12 @@ class AuxHeads(torch.nn.Module):
                 out["point_loss"] = out["point_loss"] + F.smooth_l1_loss(
                     e_err, torch.zeros_like(e_err), beta=0.1)
             out["extent_px"] = float(e_err.detach().abs().mean()) * cell_px if mask.any() else 0.0
+            near = self.near(tokens)
+            out["point_loss"] = out["point_loss"] + F.binary_cross_entropy_with_logits(
+                near, mask.float())
+            said = near.detach() > 0
+            out["near_recall"] = float(said[mask].float().mean()) if mask.any() else 0.0
+            out["near_false"] = float(said[~mask].float().mean()) if (~mask).any() else 0.0
         if self.state is not None:
             pred = self.state(tokens.reshape(tokens.shape[0], -1))
             out["state_loss"] = F.mse_loss(pred, batch["state"])
@@ -93,7 +103,7 @@ def export_heads(aux: AuxHeads, classes: list[str], grid: int, order: list[str],
     if aux.box is None or aux.points is None or aux.extent is None:
         return False
     heads = LayoutHeads(aux.box.in_features, classes, grid)
-    heads.load_state_dict({f"{part}.{k}": v for part in ("box", "points", "extent")
+    heads.load_state_dict({f"{part}.{k}": v for part in LayoutHeads.PARTS
                            for k, v in getattr(aux, part).state_dict().items()})
     heads.save(ckpt_dir, order)
     return True

@@ -109,7 +109,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "of --init-from")
     p.add_argument("--freeze-vision", action="store_true",
                    help="keep the vision tower as --init-from has it (a --vision-only run's "
-                        "export); the auxiliary heads are off")
+                        "export); the auxiliary heads are off, but with --vision-only only they "
+                        "train, on the fixed tower, from its layout heads where it has them")
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps in this invocation (state saved; continue "
                         "with --resume); the schedule still spans --steps")

@@ -77,7 +77,8 @@ class TrainConfig:
     image_pos: bool = False      # a learned embedding of each image token's grid place after the
                                  # projector (TwinConfig.image_pos; session 11)
     freeze_vision: bool = False  # keep the vision tower as it starts (--init-from a vision-only
-                                 # run): the decoder, projector and proprio embedding train
+                                 # run): the decoder, projector and proprio embedding train;
+                                 # with vision_only the auxiliary heads alone train on it
     side_weight: float = 1.0     # training-loss weight of MOVE REASONING's side words (the
                                  # token that tells "left" from "right", data.side_token_ids;
                                  # session 14); the validation loss keeps 1
@@ -259,11 +260,11 @@ class Trainer:
         if cfg.vision_only and not any_aux:
             raise ValueError("vision_only: the tower trains on the auxiliary heads alone; set "
                              "--box-weight, --point-weight or --state-weight > 0")
-        if cfg.vision_only and cfg.freeze_vision:
-            raise ValueError("vision_only and freeze_vision: nothing would train; pick one")
-        if cfg.freeze_vision and any_aux:
-            raise ValueError("freeze_vision: the auxiliary heads train the vision tower, which "
-                             "stays fixed; set --box-weight, --point-weight, --state-weight to 0")
+        if cfg.freeze_vision and any_aux and not cfg.vision_only:
+            raise ValueError("freeze_vision: the auxiliary heads would train the fixed tower "
+                             "beside the decoder; set --box-weight, --point-weight, "
+                             "--state-weight to 0, or add --vision-only to train the heads "
+                             "alone on it")
         if cfg.side_flip and (cfg.box_weight > 0 or cfg.point_weight > 0):
             raise ValueError("side_flip with the box or point heads: a flipped box is not the "
                              "image's; train the tower apart (--freeze-vision)")
@@ -370,6 +371,22 @@ class Trainer:
                 (Path(ckpt_dir) / HEADS_FILE).is_file():
             self.heads_from = Path(ckpt_dir)  # the tower does not change: its heads still read it
             self.init_parts.append("layout heads")
+            if self.aux is not None:  # the heads alone on the fixed tower: they start from these
+                self._aux_from_heads(Path(ckpt_dir))
+
+    def _aux_from_heads(self, ckpt_dir: Path) -> None:
+        """The auxiliary heads that a checkpoint's layout heads have (same classes and shape)
+        start from them; the rest (a head added since) start fresh."""
+        from agent.reasoner.models.heads import LayoutHeads
+        src = LayoutHeads.load(ckpt_dir)
+        if src is None or src.heads.classes != self.box_names:
+            return
+        for part in LayoutHeads.PARTS:
+            mine, theirs = getattr(self.aux, part, None), getattr(src.heads, part, None)
+            if mine is not None and theirs is not None and \
+                    mine.weight.shape == theirs.weight.shape:
+                mine.load_state_dict(theirs.state_dict())
+                self.init_parts.append(f"{part} head")
 
     def _add_number_waves(self, scale: float) -> None:
         """Adds to each number token's embedding row (`number_token_values`: "156" and "Ġ156")

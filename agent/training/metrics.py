@@ -196,6 +196,52 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
             "no_action": missing, "n": len(steps)}
 
 
+def heads_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 256) -> dict:
+    """{"small_found", "large_found", "extra", "box_px", "gripper_px", "same_names", "n"}: the
+    layout heads alone (no decoder) on `max_steps` evenly spaced recorded steps, against the
+    demonstration's VISIBLE OBJECTS and gripper pixel. found: as `free_running_error`'s; extra:
+    the share of the heads' objects with no demonstrated one of that name within FOUND_PX;
+    box_px: the mean coordinate error of a found object's box; same_names: the share of steps
+    whose list has exactly the demonstration's names."""
+    import torch
+    from agent.reasoner import ecot
+    from agent.reasoner.models.heads import LayoutHeads
+    from agent.reasoner.models.twin import TwinPolicy, preprocess
+    from . import data as D
+    heads = LayoutHeads.load(ckpt_dir)
+    if heads is None:
+        raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
+                         "--box-weight and --point-weight exports them)")
+    model = TwinPolicy.load(ckpt_dir).eval()
+    episodes, _ = D.load_steps(data_dir, indices=indices)
+    steps = [s for ep in episodes for s in ep]
+    steps = [steps[i] for i in np.linspace(0, len(steps) - 1, min(max_steps, len(steps))).astype(int)]
+    found: dict[str, list[bool]] = {"small": [], "large": []}
+    extra, box, grip, names = [], [], [], []
+    with torch.no_grad():
+        for s in steps:
+            lay = heads.read(model.vision(preprocess(D.decode_image(s.image_jpeg).copy()))[0])
+            trace = ecot.parse_trace(s.reasoning)
+            truth = ecot.parse_boxes(trace.get(ecot.VISIBLE))
+            for name, xy in truth:
+                size = "small" if xy[2] - xy[0] < SMALL_BOX_PX else "large"
+                near = [b for n, b in lay.objects if n == name and centre_px(b, xy) <= FOUND_PX]
+                found[size].append(bool(near))
+                if near:
+                    best = min(near, key=lambda b: centre_px(b, xy))
+                    box.append(float(np.abs(np.subtract(best, xy)).mean()))
+            extra += [not any(n == name and centre_px(b, xy) <= FOUND_PX for n, xy in truth)
+                      for name, b in lay.objects]
+            names.append(sorted(n for n, _ in lay.objects) == sorted(n for n, _ in truth))
+            point = ecot.parse_gripper(trace.get(ecot.GRIPPER))
+            if point and lay.gripper_px:
+                grip.append(float(np.hypot(*np.subtract(lay.gripper_px, point[0]))))
+    mean = lambda xs: round(float(np.mean(xs)), 4) if len(xs) else None  # noqa: E731
+    return {"small_found": mean(found["small"]), "large_found": mean(found["large"]),
+            "extra": mean(extra), "box_px": mean(box), "gripper_px": mean(grip),
+            "same_names": mean(names), "n": len(steps)}
+
+
 def heads_ids(layout, enc) -> list[int]:
     """What follows the VISIBLE OBJECTS tag when the heads write it: the boxes' ids, then, where
     the checkpoint's order has GRIPPER POSITION next, its tag and the gripper's opening."""
@@ -265,11 +311,10 @@ def main(argv=None) -> int:
                    help="with --flip-sides: the gripper's next points mirrored too, as "
                         "--side-flip-full trains")
     p.add_argument("--heads", action="store_true",
-                   help="with --free: the checkpoint's layout heads write VISIBLE OBJECTS and "
-                        "the gripper's first point, as the reasoner does with them")
+                   help="the checkpoint's layout heads alone against the demonstrations' boxes "
+                        "and gripper pixel; with --free: they write VISIBLE OBJECTS and the "
+                        "gripper's first point, as the reasoner does with them")
     args = p.parse_args(argv)
-    if args.heads and not args.free:
-        p.error("--heads scores the free-running check: add --free")
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
     import pyarrow  # noqa: F401  (fail early without the dataset reader)
@@ -286,6 +331,11 @@ def main(argv=None) -> int:
                                                 flip_sides=args.flip_sides,
                                                 flip_full=args.flip_full,
                                                 heads=args.heads)))
+        except ValueError as e:
+            p.error(str(e))
+    elif args.heads:
+        try:
+            print(json.dumps(heads_error(args.checkpoint, args.data, idx, args.max_steps or 256)))
         except ValueError as e:
             p.error(str(e))
     else:
