@@ -707,6 +707,9 @@ def test_the_free_running_check_lets_the_layout_heads_write_the_boxes(tmp_path, 
     enc = Encoder(tok, ecot.GRIPPER_FIRST_ORDER)
     ids = heads_ids(truth, enc)
     assert calls[1] - calls[0] == 1 + len(ids)  # the tag, then the heads' ids
+    prompt = tok.encode(ecot.prompt_text("put the red cube in the bowl"), add_special_tokens=False)
+    n_img = TwinPolicy.load(ckpt).cfg.num_image_tokens
+    assert calls[0] == 1 + n_img + len(prompt) + 1  # BOS, image, prompt, the first tag given
     assert tok.decode(ids).strip().startswith("a bowl [60, 100, 90, 130], a red cube")
     assert tok.decode(ids).strip().endswith("GRIPPER POSITION: [120, 90,")
     assert heads_ids(truth, Encoder(tok, ecot.BRIDGE_ORDER)) == \

@@ -145,7 +145,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         for s in steps:
             prompt = [tok.bos_token_id] + tok.encode(ecot.prompt_text(s.instruction),
                                                      add_special_tokens=False)
-            forced: list[int] = []
+            # The first tag is given, as the reasoner gives it (the model learnt each step's
+            # end tag, never the first): before session 24 the check left it out, and the
+            # model, off its training sequences, wrote a wrong TASK and PLAN.
+            forced: list[int] = [] if force_upto else [enc.tag_id[enc.order[0]]]
             for tag, content in (enc.trace_ids(s.reasoning) if force_upto else []):
                 forced += [enc.tag_id[tag]] + content
                 if tag == force_upto:
