@@ -1,7 +1,7 @@
 """Training-only heads on the vision tower's tokens: they make the tower say, in its own
 features, where things are, so that the decoder can read positions off an unseen layout rather
-than remember each layout's trace. The box, point and extent heads are
-exported with the checkpoint (`export_heads`); the state head is training-only.
+than remember each layout's trace. The box, point, extent and near heads are exported with the
+checkpoint as its layout heads (`export_heads`); the state head is training-only.
 
 - the box head (`box_weight`): per image token, a linear classifier of which object's VISIBLE
   OBJECTS box covers that patch, or whether the gripper's pixel (GRIPPER POSITION's first point)
@@ -10,10 +10,10 @@ exported with the checkpoint (`export_heads`); the state head is training-only.
   (within one patch), where that object's box centre, or the gripper's pixel, is from the
   token's centre, in patches (`data.point_targets`; smooth L1). A class per patch places a
   10 px cube to a 32 px cell, 20 px off as text (docs/training.md); this asks the tower for a
-  fraction of a cell, which is what a grasp needs. With it, the extent head: the same
-  patches' box half width and height (0 for the gripper's pixel), so that the box head, the
-  point head and the extent head together write VISIBLE OBJECTS and the gripper's pixel
-  (agent/reasoner/models/heads.py, exported with the checkpoint: `export_heads`);
+  fraction of a cell, which is what a grasp needs. With it, the extent head (the same
+  patches' box half width and height, 0 for the gripper's pixel) and the near head (whether
+  each class's point is within a cell: several classes a patch), so that together they write
+  VISIBLE OBJECTS and the gripper's pixel (agent/reasoner/models/heads.py);
 - the state head (`state_weight`): one linear map from all the image tokens to the TCP's
   position (x, y, z in the base frame, `observation.state`) and the gripper's opening,
   standardised with the training episodes' mean and spread. The reasoning's MOVE REASONING (is
@@ -98,8 +98,8 @@ class AuxHeads(torch.nn.Module):
 
 
 def export_heads(aux: AuxHeads, classes: list[str], grid: int, order: list[str], ckpt_dir) -> bool:
-    """Writes the box, point and extent heads into an exported checkpoint as its layout heads
-    (agent/reasoner/models/heads.py); False (nothing written) without all three."""
+    """Writes the box, point, extent and near heads into an exported checkpoint as its layout
+    heads (agent/reasoner/models/heads.py); False (nothing written) without them."""
     if aux.box is None or aux.points is None or aux.extent is None:
         return False
     heads = LayoutHeads(aux.box.in_features, classes, grid)

@@ -475,8 +475,8 @@ class Trainer:
         return dest
 
     def _export_heads(self, dest: Path) -> None:
-        """The layout heads into an export: this run's box, point and extent heads, or the
-        frozen tower's checkpoint's (agent/reasoner/models/heads.py)."""
+        """The layout heads into an export: this run's box, point, extent and near heads, or
+        the frozen tower's checkpoint's (agent/reasoner/models/heads.py)."""
         from agent.reasoner.models.heads import HEADS_FILE
         from .aux import export_heads
         if self.aux is not None:

@@ -1,5 +1,5 @@
 """The layout heads: VISIBLE OBJECTS and the gripper's pixel read off the vision tower's tokens
-by three linear heads, instead of written by the decoder.
+by four linear heads, instead of written by the decoder.
 
 The decoder learns each seen layout's boxes rather than reading them off the tower (docs/
 training.md, session 23), while the tower's own linear point head places them on new layouts to

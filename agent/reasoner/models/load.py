@@ -40,7 +40,7 @@ def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
                 unnorm_key: str = "", quantize: str = "", layout_heads: bool = True) -> PolicyModel:
     """The policy in directory `path`; `quantize`: "" | "int8" (CPU dynamic) | "bnb8" (GPU);
     `layout_heads`: a twin checkpoint's layout heads, where it has them, write VISIBLE OBJECTS
-    and the gripper's first point (`PolicyModel.layout`)."""
+    and the gripper's first point (`PolicyModel.read_layout`)."""
     offline()
     ckpt = Path(path)
     if not (ckpt / "config.json").is_file():
