@@ -103,11 +103,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
-    from agent.reasoner.models.heads import LayoutHeads
-    layout_heads = LayoutHeads.load(ckpt_dir) if heads else None
-    if heads and layout_heads is None:
-        raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
-                         "--box-weight and --point-weight exports them)")
+    layout_heads = checkpoint_heads(ckpt_dir) if heads else None
     if heads and (force_upto or flip_sides):
         raise ValueError("heads: the heads write the boxes; it does not take force_upto or "
                          "flip_sides")
@@ -208,13 +204,9 @@ def heads_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int
     whose list has exactly the demonstration's names."""
     import torch
     from agent.reasoner import ecot
-    from agent.reasoner.models.heads import LayoutHeads
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
-    heads = LayoutHeads.load(ckpt_dir)
-    if heads is None:
-        raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
-                         "--box-weight and --point-weight exports them)")
+    heads = checkpoint_heads(ckpt_dir)
     model = TwinPolicy.load(ckpt_dir).eval()
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in ep]
@@ -243,6 +235,16 @@ def heads_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int
     return {"small_found": mean(found["small"]), "large_found": mean(found["large"]),
             "extra": mean(extra), "box_px": mean(box), "gripper_px": mean(grip),
             "same_names": mean(names), "n": len(steps)}
+
+
+def checkpoint_heads(ckpt_dir: str):
+    """The checkpoint's layout heads (`heads.OrderedHeads`); a clear error where it has none."""
+    from agent.reasoner.models.heads import LayoutHeads
+    heads = LayoutHeads.load(ckpt_dir)
+    if heads is None:
+        raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
+                         "--box-weight and --point-weight exports them)")
+    return heads
 
 
 def heads_ids(layout, enc) -> list[int]:
