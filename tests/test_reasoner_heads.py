@@ -106,3 +106,31 @@ def test_a_checkpoint_with_heads_loads_its_reader_unless_told_not_to(tmp_path):
     assert p.decode(opening[ecot.GRIPPER]) == lay.gripper_prefix()
     assert load_policy(ckpt, layout_heads=False).read_layout is None
     assert load_policy(src).written_steps(frames(1)[0]) == ({}, {})
+
+
+def test_the_encoder_and_the_heads_share_one_tower_pass_a_frame(tmp_path, monkeypatch):
+    import torch
+
+    from agent.reasoner.models import twin
+    ckpt = tmp_path / "with-heads"
+    shutil.copytree(tiny_checkpoint("twin", tmp_path / "cache"), ckpt)
+    cfg = json.loads((ckpt / "config.json").read_text())["twin"]
+    LayoutHeads(cfg["vision_width"], ["a bowl", "the gripper"],
+                cfg["image_size_px"] // cfg["patch_px"]).save(ckpt)
+    passes = []
+    real = twin.preprocess
+    monkeypatch.setattr(twin, "preprocess", lambda rgb, dtype: passes.append(1) or real(rgb, dtype))
+    p = load_policy(ckpt)
+    a, b = frames(2)
+    emb = p.encoder(a)
+    p.read_layout(a)
+    assert len(passes) == 1
+    p.read_layout(b)
+    assert len(passes) == 2
+    p.encoder(a)  # back to the first frame: its pass again
+    p.read_layout(a.copy())  # the same pixels in a new array: that pass's output
+    assert len(passes) == 3
+    model = twin.TwinPolicy.load(ckpt, torch.float32)
+    with torch.no_grad():
+        direct = model.image_embeds(real(a, torch.float32))[0]
+    assert torch.allclose(emb, direct, atol=1e-5)

@@ -85,16 +85,24 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     table = wrap_embeddings(lm, model.cfg.num_image_tokens)
     tok = _tokenizer(ckpt)
 
+    last: dict = {}  # the last frame and its tower output: the encoder and the heads share one pass
+
+    def tower(rgb: np.ndarray) -> torch.Tensor:
+        if "rgb" not in last or not np.array_equal(last["rgb"], rgb):
+            with torch.no_grad():
+                last["tokens"] = model.vision(preprocess(rgb, dtype).to(device))
+            last["rgb"] = np.array(rgb, copy=True)
+        return last["tokens"]
+
     def encoder(rgb: np.ndarray, proprio=None) -> torch.Tensor:
         state = None if proprio is None else torch.tensor([proprio], dtype=torch.float32)
-        return model.image_embeds(preprocess(rgb, dtype).to(device), state)[0]
+        return model.embeds_of(tower(rgb), state)[0]
 
     from .heads import LayoutHeads
     heads = LayoutHeads.load(ckpt)
 
     def read_layout(rgb: np.ndarray):
-        with torch.no_grad():
-            return heads.read(model.vision(preprocess(rgb, dtype).to(device))[0].cpu())
+        return heads.read(tower(rgb)[0].cpu())
 
     return PolicyModel(name=ckpt.name, layout="twin", lm=lm, tokenizer=tok,
                        actions=ActionTokenizer(action_vocab_size(tok)), stats=None,

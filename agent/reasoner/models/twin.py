@@ -181,7 +181,12 @@ class TwinPolicy(nn.Module):
     def image_embeds(self, pixel_values: torch.Tensor, proprio=None) -> torch.Tensor:
         """[B, 3, 224, 224] normalised pixels (and [B, D] raw proprioception, for a policy that
         takes it) -> [B, num_image_tokens, hidden] decoder inputs."""
-        img = self.project(self.vision(pixel_values))
+        return self.embeds_of(self.vision(pixel_values), proprio)
+
+    def embeds_of(self, vision_tokens: torch.Tensor, proprio=None) -> torch.Tensor:
+        """`image_embeds` from the vision tower's output ([B, patches, width]), for a caller that
+        also reads that output (the layout heads)."""
+        img = self.project(vision_tokens)
         if self.proprio is None:
             return img
         if proprio is None:
