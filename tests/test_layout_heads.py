@@ -101,6 +101,8 @@ def test_layout_text_parses_back_and_the_gripper_prefix_is_a_token_prefix():
     pre = tok.encode(" " + lay.gripper_prefix(), add_special_tokens=False)
     assert tok.encode(" " + full, add_special_tokens=False)[:len(pre)] == pre
     assert Layout((), None).gripper_prefix() == "" and Layout((), None).visible_text() == ""
+    assert ecot.parse_gripper(lay.gripper_text()) == [(90, 220)]  # a one-point checkpoint's step
+    assert Layout((), None).gripper_text() == ""
 
 
 def test_heads_save_load_round_trip_and_the_listing_order(tmp_path):

@@ -134,3 +134,30 @@ def test_the_encoder_and_the_heads_share_one_tower_pass_a_frame(tmp_path, monkey
     with torch.no_grad():
         direct = model.image_embeds(real(a, torch.float32))[0]
     assert torch.allclose(emb, direct, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["ecot", "fast", "fast-async", "fast-exact"])
+def test_one_point_checkpoint_takes_the_whole_gripper_step_from_the_heads(mode, policy):
+    """A checkpoint trained on the gripper's place alone (`"gripper_points": 1`): the heads
+    write GRIPPER POSITION whole, `[x, y]`, and no request is sent for it."""
+    from dataclasses import replace
+    one = replace(policy, gripper_points=1)
+    eng = make_engine("transformers", one)
+    sched = make_scheduler(mode, eng, SHORT)
+    grip = one.tag_ids[ecot.GRIPPER][0]
+    fs = frames(2)
+    try:
+        with spied(eng) as calls:
+            ds = [sched.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(fs)]
+            if hasattr(sched, "drain"):
+                sched.drain()
+        for f, d in zip(fs, ds):
+            written, opening = one.written_steps(f)
+            assert opening == {}
+            assert one.decode(written[ecot.GRIPPER]) == _layout(f).gripper_text()
+            assert dict(d.steps)[ecot.GRIPPER] == written[ecot.GRIPPER]
+        assert not any(r.tag == ecot.GRIPPER or r.prompt_ids[-1] == grip
+                       for c in calls for r in c)
+    finally:
+        sched.close()
+        eng.close()

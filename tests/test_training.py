@@ -955,3 +955,44 @@ def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
         use_bf16("bf16", no_bf16=True)
     with pytest.raises(ValueError, match="choose one of"):
         use_bf16("fp16")
+
+
+def test_one_gripper_point_keeps_the_place_alone_and_the_checkpoint_says_so(tiny_data, tmp_path):
+    """--gripper-points 1: GRIPPER POSITION is trained as the gripper's place alone (no path the
+    side could be read off), the export records it, and the reasoner and the checks load it."""
+    from transformers import PreTrainedTokenizerFast
+
+    from agent.reasoner.models import heads as H
+    from agent.reasoner.models.load import load_policy
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.cli import run
+    from agent.training.data import Encoder, keep_points, load_steps
+    from agent.training.metrics import checkpoint_encoder, heads_ids
+    assert keep_points("[134, 63, 134, 70, 134, 75]", 1) == "[134, 63]"
+    assert keep_points("[1, 2, 3, 4, 5, 6]", 2) == "[1, 2, 3, 4]"
+    assert keep_points("not seen", 1) == "not seen"
+    episodes, _ = load_steps(tiny_data)
+    step = episodes[1][2]
+    tok = build_tokenizer()
+    label = ecot.parse_trace(step.reasoning)
+    path = ecot.parse_gripper(label.get(ecot.GRIPPER))
+    assert len(path) > 1
+    for n, want in ((1, path[:1]), (0, path)):
+        ids, _, _ = Encoder(tok, ecot.GRIPPER_FIRST_ORDER, n).encode(step)
+        prompt_len = 1 + len(tok.encode(ecot.prompt_text(step.instruction),
+                                        add_special_tokens=False))
+        written = ecot.parse_trace(tok.decode(ids[prompt_len:-9]))
+        assert ecot.parse_gripper(written.get(ecot.GRIPPER)) == want
+        assert written.get(ecot.MOVE) == label.get(ecot.MOVE)
+    with pytest.raises(ValueError, match="gripper_points"):
+        Encoder(tok, ecot.GRIPPER_FIRST_ORDER, -1)
+    out = tmp_path / "one"
+    assert run(_args(tiny_data, out, steps=1, order="gripper-first", gripper_points=1)) == 0
+    ckpt = out / "export"
+    assert json.loads((ckpt / "config.json").read_text())["gripper_points"] == 1
+    assert load_policy(ckpt).gripper_points == 1
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
+    enc = checkpoint_encoder(tok, str(ckpt))
+    assert enc.gripper_points == 1 and enc.order == ecot.GRIPPER_FIRST_ORDER
+    lay = H.Layout((("a bowl", (60, 100, 90, 130)),), (120, 90))
+    assert tok.decode(heads_ids(lay, enc)).strip().endswith("GRIPPER POSITION: [120, 90]")

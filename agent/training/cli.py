@@ -98,6 +98,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --side-flip: mirror the rest of the flipped examples' sideways "
                         "world too (the gripper's next points, left/right in the move, the "
                         "action's y) and train all of their trace but the mirrored box")
+    p.add_argument("--gripper-points", type=int, default=TrainConfig.gripper_points, metavar="N",
+                   help="keep GRIPPER POSITION's first N points (1: the gripper's place alone, "
+                        "which a checkpoint's layout heads then write whole; 0: all)")
     p.add_argument("--order", choices=tuple(ecot.ORDERS), default=TrainConfig.order,
                    help="the trace's order of reasoning steps: bridge (ECoT's), or gripper-first "
                         "(GRIPPER POSITION right after VISIBLE OBJECTS, before the reasoning about "

@@ -248,13 +248,29 @@ def point_targets(reasoning: str, classes: dict[str, int], grid: int,
     return PointTargets(offsets, np.isfinite(best), extents)
 
 
+def keep_points(gripper_text: str, n: int) -> str:
+    """GRIPPER POSITION's content with its first `n` points: `[x1, y1, x2, y2, ...]` ->
+    `[x1, y1]` for 1 (unchanged when it is not a list of points). With one point the trace
+    holds the gripper's place alone, no path toward the target that MOVE REASONING's side could
+    be read off instead of the two places (session 25)."""
+    points = ecot.parse_gripper(gripper_text)
+    if not points:
+        return gripper_text
+    return "[" + ", ".join(str(v) for p in points[:n] for v in p) + "]"
+
+
 class Encoder:
     """Builds (ids, labels, groups) for one step; caches the per-text encodings."""
 
-    def __init__(self, tokenizer, order: tuple[str, ...] = ecot.BRIDGE_ORDER):
+    def __init__(self, tokenizer, order: tuple[str, ...] = ecot.BRIDGE_ORDER,
+                 gripper_points: int = 0):
+        """`gripper_points`: GRIPPER POSITION keeps its first N points (`keep_points`; 0: all)."""
         if sorted(order) != sorted(ecot.TAGS) or order[-1] != ecot.ACTION:
             raise ValueError(f"order {order}: every tag once, {ecot.ACTION} last")
-        self.tok, self.order = tokenizer, order
+        if not gripper_points >= 0:
+            raise ValueError(f"gripper_points = {gripper_points}: a count of points, >= 0 "
+                             "(0: all of them)")
+        self.tok, self.order, self.gripper_points = tokenizer, order, gripper_points
         self.actions = ActionTokenizer(len(tokenizer))
         self.tag_id = {t: tokenizer.convert_tokens_to_ids(t) for t in ecot.TAGS}
         for tag, tid in self.tag_id.items():
@@ -288,6 +304,8 @@ class Encoder:
     def trace_ids(self, reasoning: str) -> list[tuple[str, list[int]]]:
         """The trace's steps in this encoder's order (whatever order the label wrote them in)."""
         texts = dict(ecot.parse_trace(reasoning).steps)
+        if self.gripper_points and texts.get(ecot.GRIPPER):
+            texts[ecot.GRIPPER] = keep_points(texts[ecot.GRIPPER], self.gripper_points)
         return [(tag, self._enc(" " + texts[tag]) if texts[tag] else [])
                 for tag in self.order[:-1] if tag in texts]
 

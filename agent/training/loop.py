@@ -99,6 +99,9 @@ class TrainConfig:
     side_flip_full: bool = False  # with side_flip: mirror the flipped examples' sideways world
                                  # too (the gripper's next points, the move's left/right, the
                                  # action's y) and label all but the mirrored box (session 21)
+    gripper_points: int = 0      # GRIPPER POSITION's points kept (data.keep_points; 0: all;
+                                 # 1: the gripper's place alone, which the layout heads write
+                                 # whole; session 25), written to the checkpoint's config.json
     order: str = "bridge"        # the trace's order of reasoning steps (ecot.ORDERS), written to
                                  # the checkpoint's config.json for the reasoner to follow
 
@@ -226,7 +229,7 @@ class Trainer:
         train, val = split_episodes(episodes, cfg.val_episodes, cfg.seed, weights)
         if cfg.order not in ecot.ORDERS:
             raise ValueError(f"order = {cfg.order!r}: choose one of {', '.join(ecot.ORDERS)}")
-        self.enc = D.Encoder(tokenizer, ecot.ORDERS[cfg.order])
+        self.enc = D.Encoder(tokenizer, ecot.ORDERS[cfg.order], cfg.gripper_points)
         self.batcher = D.Batcher(renumber(train), self.enc, cfg.batch_size, cfg.seed,
                                  cfg.stale_prob, shift_px=cfg.shift_px, brightness=cfg.brightness,
                                  shift_labels=cfg.shift_labels, side_flip=cfg.side_flip,
@@ -462,6 +465,8 @@ class Trainer:
         self.model.train()
         meta = json.loads((tmp / "config.json").read_text())
         meta["order"] = self.cfg.order  # the reasoner writes the trace in this order (models/load.py)
+        if self.cfg.gripper_points:  # and GRIPPER POSITION with this many points
+            meta["gripper_points"] = self.cfg.gripper_points
         meta["training"] = {"steps": self.step, "seed": self.cfg.seed, "data": self.cfg.data,
                             "batch_size": self.cfg.batch_size, "train_steps_in_data": self.n_train_steps}
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))

@@ -30,12 +30,11 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner.actions import ActionTokenizer, load_stats
-    from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy
     from . import data as D
     model = TwinPolicy.load(ckpt_dir).eval()
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
-    enc, acts = D.Encoder(tok, twin_order(ckpt_dir)), ActionTokenizer(len(tok))
+    enc, acts = checkpoint_encoder(tok, ckpt_dir), ActionTokenizer(len(tok))
     stats = load_stats(f"{ckpt_dir}/dataset_statistics.json")
     episodes, _ = D.load_steps(data_dir, indices=indices)
     steps = [s for ep in episodes for s in ep]
@@ -100,7 +99,6 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
     from agent.reasoner.actions import ActionTokenizer, load_stats
-    from agent.reasoner.models.load import twin_order
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
     layout_heads = checkpoint_heads(ckpt_dir) if heads else None
@@ -115,7 +113,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt_dir)
     acts, stats = ActionTokenizer(len(tok)), load_stats(f"{ckpt_dir}/dataset_statistics.json")
     action_id = tok.convert_tokens_to_ids(ecot.ACTION)
-    enc = D.Encoder(tok, twin_order(ckpt_dir))
+    enc = checkpoint_encoder(tok, ckpt_dir)
     if force_upto is not None and force_upto not in ecot.TAGS[:-1]:
         raise ValueError(f"force_upto: {force_upto!r} is not a reasoning tag; "
                          f"one of {', '.join(ecot.TAGS[:-1])}")
@@ -247,15 +245,24 @@ def checkpoint_heads(ckpt_dir: str):
     return heads
 
 
+def checkpoint_encoder(tok, ckpt_dir: str):
+    """The training encoder of a twin checkpoint's trace: its order and its GRIPPER POSITION
+    points (config.json)."""
+    from agent.reasoner.models.load import twin_gripper_points, twin_order
+    from . import data as D
+    return D.Encoder(tok, twin_order(ckpt_dir), twin_gripper_points(ckpt_dir))
+
+
 def heads_ids(layout, enc) -> list[int]:
     """What follows the VISIBLE OBJECTS tag when the heads write it: the boxes' ids, then, where
-    the checkpoint's order has GRIPPER POSITION next, its tag and the gripper's opening."""
+    the checkpoint's order has GRIPPER POSITION next, its tag and the gripper's opening (its
+    whole point for a checkpoint trained on one, `enc.gripper_points`)."""
     from agent.reasoner import ecot
     ids = enc.tok.encode(" " + layout.visible_text(), add_special_tokens=False)
     following = enc.order[enc.order.index(ecot.VISIBLE) + 1]
-    if following == ecot.GRIPPER and layout.gripper_prefix():
-        ids += [enc.tag_id[ecot.GRIPPER]] + enc.tok.encode(" " + layout.gripper_prefix(),
-                                                          add_special_tokens=False)
+    point = layout.gripper_text() if enc.gripper_points == 1 else layout.gripper_prefix()
+    if following == ecot.GRIPPER and point:
+        ids += [enc.tag_id[ecot.GRIPPER]] + enc.tok.encode(" " + point, add_special_tokens=False)
     return ids
 
 

@@ -123,6 +123,9 @@ class PolicyModel:
     # The layout heads' reader (models/heads.py): a 224x224x3 uint8 frame -> its `Layout`;
     # None: the decoder writes VISIBLE OBJECTS and GRIPPER POSITION itself.
     read_layout: object = None
+    # GRIPPER POSITION's points as trained (config.json's "gripper_points"; 0: the recorded
+    # path). With 1 the heads write that step whole, else its opening.
+    gripper_points: int = 0
 
     @property
     def bos_id(self) -> int:
@@ -149,14 +152,19 @@ class PolicyModel:
     def written_steps(self, rgb224: np.ndarray) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
         """(whole, opening): what the layout heads write for this frame, as content ids. `whole`:
         steps written entirely (VISIBLE OBJECTS), no request; `opening`: the first tokens of a
-        step the decoder goes on with (GRIPPER POSITION's `[x, y,`). Both empty without heads."""
+        step the decoder goes on with (GRIPPER POSITION's `[x, y,`; the whole `[x, y]` for a
+        checkpoint trained on one point, in `whole`). Both empty without heads."""
         if self.read_layout is None:
             return {}, {}
         lay = self.read_layout(rgb224)
         enc = lambda text: list(self.tokenizer.encode(" " + text, add_special_tokens=False)) \
             if text else []  # noqa: E731 (an empty step has no content ids, as trained)
-        opening = {ecot.GRIPPER: enc(lay.gripper_prefix())} if lay.gripper_px else {}
-        return {ecot.VISIBLE: enc(lay.visible_text())}, opening
+        whole = {ecot.VISIBLE: enc(lay.visible_text())}
+        if not lay.gripper_px:
+            return whole, {}
+        if self.gripper_points == 1:
+            return {**whole, ecot.GRIPPER: enc(lay.gripper_text())}, {}
+        return whole, {ecot.GRIPPER: enc(lay.gripper_prefix())}
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

@@ -67,6 +67,13 @@ class Layout:
             return ""
         return f"[{self.gripper_px[0]}, {self.gripper_px[1]},"
 
+    def gripper_text(self) -> str:
+        """GRIPPER POSITION's whole content for a checkpoint trained on the gripper's place
+        alone (`"gripper_points": 1`): `[x, y]`; empty when the gripper was not seen."""
+        if self.gripper_px is None:
+            return ""
+        return f"[{self.gripper_px[0]}, {self.gripper_px[1]}]"
+
 
 class LayoutHeads(nn.Module):
     PARTS = ("box", "points", "extent", "near")

@@ -78,6 +78,12 @@ def twin_order(ckpt: str | Path) -> tuple[str, ...]:
     return ecot.ORDERS[meta.get("order", "bridge")]
 
 
+def twin_gripper_points(ckpt: Path) -> int:
+    """GRIPPER POSITION's points a twin checkpoint was trained on (config.json's
+    "gripper_points", written by the trainer; 0: the recorded path)."""
+    return int(json.loads((Path(ckpt) / "config.json").read_text()).get("gripper_points", 0))
+
+
 def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     from .twin import TwinPolicy, preprocess
     model = TwinPolicy.load(ckpt, dtype).to(device)
@@ -110,7 +116,8 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
                        order=twin_order(ckpt), images=table,
                        llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
                        proprio_mean=model.cfg.proprio_mean,
-                       read_layout=read_layout if heads is not None else None)
+                       read_layout=read_layout if heads is not None else None,
+                       gripper_points=twin_gripper_points(ckpt))
 
 
 def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:
