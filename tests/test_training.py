@@ -957,9 +957,11 @@ def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
         use_bf16("fp16")
 
 
-def test_one_gripper_point_keeps_the_place_alone_and_the_checkpoint_says_so(tiny_data, tmp_path):
+def test_one_gripper_point_keeps_the_place_alone_and_the_checkpoint_says_so(tiny_data, tmp_path,
+                                                                          capsys):
     """--gripper-points 1: GRIPPER POSITION is trained as the gripper's place alone (no path the
-    side could be read off), the export records it, and the reasoner and the checks load it."""
+    side could be read off), the export records it, the reasoner and the checks load it,
+    and a resume with another count is refused."""
     from transformers import PreTrainedTokenizerFast
 
     from agent.reasoner.models import heads as H
@@ -996,3 +998,5 @@ def test_one_gripper_point_keeps_the_place_alone_and_the_checkpoint_says_so(tiny
     assert enc.gripper_points == 1 and enc.order == ecot.GRIPPER_FIRST_ORDER
     lay = H.Layout((("a bowl", (60, 100, 90, 130)),), (120, 90))
     assert tok.decode(heads_ids(lay, enc)).strip().endswith("GRIPPER POSITION: [120, 90]")
+    _refused(capsys, _args(tiny_data, out, steps=2, resume=True, order="gripper-first"),
+             "resume with --gripper-points 1")

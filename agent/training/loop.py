@@ -439,6 +439,11 @@ class Trainer:
         if first_order != self.cfg.order:
             raise ValueError(f"{path}: that run trains the {first_order!r} order, this one "
                              f"{self.cfg.order!r}; resume with --order {first_order}")
+        first_points = state.get("config", {}).get("gripper_points", 0)
+        if first_points != self.cfg.gripper_points:
+            raise ValueError(f"{path}: that run keeps {first_points or 'all'} of GRIPPER "
+                             f"POSITION's points, this one {self.cfg.gripper_points or 'all'}; "
+                             f"resume with --gripper-points {first_points}")
         self.model.load_state_dict(state["model"])
         mine = sorted(self.aux.state_dict()) if self.aux is not None else []
         if sorted(state.get("aux", {})) != mine or state.get("box_names", []) != self.box_names:
