@@ -144,9 +144,12 @@ class Replayer:
         self.keys, self.lag = keys, lag
         self.seen: list[bytes] = []
         self.sent = 0
+        # `close` waits for the puts in flight: undeclaring a publisher that a subscriber
+        # callback is still putting on raises zenoh's "Already borrowed".
+        self._lock = threading.Condition()
+        self._closed, self._putting = False, 0
         self._pub = session.declare_publisher(keys.action)
         self._sub = session.declare_subscriber(keys.action, self._on)
-        self._lock = threading.Lock()
 
     def _on(self, sample) -> None:
         payload = sample.payload.to_bytes()
@@ -157,17 +160,26 @@ class Replayer:
         if a.source == "replay-marker":
             return
         with self._lock:
-            if any(p == payload for p in self.seen[-8:]):
-                return  # our own replay coming back
+            if self._closed or any(p == payload for p in self.seen[-8:]):
+                return  # closing, or our own replay coming back
             self.seen.append(payload)
             old = [self.seen[-1 - self.lag]] if len(self.seen) > self.lag else []
             prev = [self.seen[-2]] if len(self.seen) > 1 else []
-        for p in old + prev:
-            self._pub.put(p)
-            self.sent += 1
+            self._putting += 1
+        try:  # outside the lock: a local put may call `_on` again on this thread
+            for p in old + prev:
+                self._pub.put(p)
+                self.sent += 1
+        finally:
+            with self._lock:
+                self._putting -= 1
+                self._lock.notify_all()
 
     def close(self) -> None:
         self._sub.undeclare()
+        with self._lock:
+            self._closed = True
+            self._lock.wait_for(lambda: self._putting == 0, timeout=2.0)
         self._pub.undeclare()
 
 
