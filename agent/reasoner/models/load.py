@@ -78,7 +78,7 @@ def twin_order(ckpt: str | Path) -> tuple[str, ...]:
     return ecot.ORDERS[meta.get("order", "bridge")]
 
 
-def twin_gripper_points(ckpt: Path) -> int:
+def twin_gripper_points(ckpt: str | Path) -> int:
     """GRIPPER POSITION's points a twin checkpoint was trained on (config.json's
     "gripper_points", written by the trainer; 0: the recorded path)."""
     return int(json.loads((Path(ckpt) / "config.json").read_text()).get("gripper_points", 0))
