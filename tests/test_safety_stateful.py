@@ -44,6 +44,7 @@ class SafetyMachine(RuleBasedStateMachine):
         self.latched = False        # an e-stop was raised and no confirmed arm since
         self.armed_at = None
         self.applied = None         # (stamp_ns, applied_at_ns) of the last applied action
+        self.reach_at_apply_m = None  # the reach bound on the last applied action's target
         self.bad = set()            # seqs of malformed actions
         self.last = None
         self.tick(0)
@@ -139,6 +140,7 @@ class SafetyMachine(RuleBasedStateMachine):
             assert a.seq == d.action_seq and self.now - a.stamp_ns <= TTL_S * 1e9
             assert a.stamp_ns >= self.armed_at
             self.applied = (a.stamp_ns, self.now)
+            self.reach_at_apply_m = self.reach_bound_m()
             assert np.linalg.norm(d.target.position_m - self.measured.position_m) <= 0.05 + 1e-9
             assert quat_angle(self.measured.quat_xyzw, d.target.quat_xyzw) <= 0.15 + 1e-9
         if d.kind == "move":
@@ -151,11 +153,16 @@ class SafetyMachine(RuleBasedStateMachine):
             p = d.target.position_m
             assert np.all(np.isfinite(p)) and np.all(np.isfinite(d.target.quat_xyzw))
             assert np.all(p >= LO - 1e-9) and np.all(p <= HI + 1e-9)
-            assert np.linalg.norm(p - SHOULDER) <= max(
-                LIM.reach_limit_m, np.linalg.norm(self.measured.position_m - SHOULDER)) + 1e-9
+            # Within reach, or from a pose beyond it no farther than the arm was when the target
+            # was set: a move streams the target applied then, a hold is set from the pose now.
+            bound = self.reach_at_apply_m if d.kind == "move" else self.reach_bound_m()
+            assert np.linalg.norm(p - SHOULDER) <= bound + 1e-9
         for e in d.events:
             assert isinstance(e.kind, str) and isinstance(e.detail, str)
             assert all(isinstance(x, float) for x in e.requested + e.sent)
+
+    def reach_bound_m(self):
+        return max(LIM.reach_limit_m, float(np.linalg.norm(self.measured.position_m - SHOULDER)))
 
     def follow(self, d, dt_s):
         """The simulated arm: toward the target at the speed limit, orientation at once."""
@@ -177,3 +184,25 @@ SafetyMachine.TestCase.settings = settings(
     max_examples=1000, stateful_step_count=40, deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 TestSafetyStateful = SafetyMachine.TestCase
+
+
+def test_a_move_from_beyond_reach_keeps_the_bound_it_was_set_under():
+    """Found by CI: from a pose beyond the reach sphere, the applied target is clamped to the arm's
+    distance then; the arm cuts the chord toward it, so a tick later the streamed target is
+    farther from the shoulder than the arm, and no farther than the arm was."""
+    safety, now = Safety(LIM), 1_000 * MS
+    start = Pose(np.array([0.75, 0.296875, 0.5]), np.array([1.0, 0.0, 0.0, 0.0]))
+    r0 = float(np.linalg.norm(start.position_m - SHOULDER))
+    assert r0 > LIM.reach_limit_m
+    safety.tick(now, start, OK)
+    assert safety.arm(True, now_ns=now).ok
+    delta = (0.014792324533508275, -0.0390625, 0.0, 0.0, 0.0, 0.0, 0.0)
+    now += 2 * MS
+    d = safety.tick(now, start, OK, ActionInput(1, delta, now - MS, TTL_S))
+    assert d.kind == "move" and "reach" in [c.check for c in d.clamps]
+    goal = d.target.position_m
+    assert np.linalg.norm(goal - SHOULDER) <= r0 + 1e-9
+    moved = Pose(start.position_m + 0.25 * (goal - start.position_m), start.quat_xyzw)
+    d = safety.tick(now + MS, moved, OK)
+    assert d.kind == "move" and np.array_equal(d.target.position_m, goal)
+    assert np.linalg.norm(moved.position_m - SHOULDER) < np.linalg.norm(goal - SHOULDER) <= r0 + 1e-9
