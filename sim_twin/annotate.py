@@ -122,13 +122,8 @@ def move_vector(labels: np.ndarray, t: int) -> np.ndarray:
 
 
 def _relation(delta) -> str:
-    words = []
-    for axis, (neg, pos) in enumerate(ecot.RELATION_PAIRS):
-        if abs(delta[axis]) > RELATION_M:
-            words.append(pos if delta[axis] > 0 else neg)
-    if not words:
-        return "at"
-    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+    return ecot.relation_phrase([0 if abs(d) <= RELATION_M else 1 if d > 0 else -1
+                                 for d in delta[:len(ecot.RELATION_PAIRS)]])
 
 
 class Labeler:

@@ -161,3 +161,55 @@ def test_one_point_checkpoint_takes_the_whole_gripper_step_from_the_heads(mode, 
     finally:
         sched.close()
         eng.close()
+
+
+@pytest.mark.parametrize("mode", ["ecot", "ecot-5step", "fast", "fast-async", "fast-exact"])
+def test_a_relation_head_opens_move_reasoning_in_every_mode(mode, policy, monkeypatch):
+    """With a relation head (models/relation.py) MOVE REASONING starts with its opening for
+    the SUBTASK its request follows, in every mode; the decoder goes on from it (no request
+    ends at the bare tag). The head's reading is a stand-in here: the seam is under test."""
+    from dataclasses import replace
+
+    from agent.reasoner.models import relation
+    seen = []
+
+    def opening(head, layout, subtask, proprio):
+        seen.append((subtask, proprio))
+        return "The bowl is at the gripper,"
+
+    monkeypatch.setattr(relation, "relation_opening", opening)
+    rel = replace(policy, relate=relation.RelationHead())
+    eng = make_engine("transformers", rel)
+    sched = make_scheduler(mode, eng, SHORT)
+    mr = rel.tag_ids[ecot.MOVE_REASONING][0]
+    want = rel.content_ids("The bowl is at the gripper,")
+    fs = frames(3)
+    try:
+        with spied(eng) as calls:
+            ds = [sched.step(Observation(f, INSTRUCTION, t, proprio=(0.5, 0.0, 0.3, 1.0)))
+                  for t, f in enumerate(fs)]
+            if hasattr(sched, "drain"):
+                sched.drain()
+        for d in ds:
+            assert dict(d.steps)[ecot.MOVE_REASONING][:len(want)] == want
+        assert seen and all(p == (0.5, 0.0, 0.3, 1.0) for _, p in seen)
+        assert not any(r.prompt_ids[-1] == mr for c in calls for r in c)
+        for r in (r for c in calls for r in c if r.tag == ecot.MOVE_REASONING):
+            assert list(r.prompt_ids[-len(want):]) == want
+    finally:
+        sched.close()
+        eng.close()
+
+
+def test_without_a_relation_head_move_reasoning_has_no_opening(policy):
+    sched_engine = make_engine("transformers", policy)
+    sched = make_scheduler("ecot", sched_engine, SHORT)
+    mr = policy.tag_ids[ecot.MOVE_REASONING][0]
+    try:
+        with spied(sched_engine) as calls:
+            sched.step(Observation(frames(1)[0], INSTRUCTION, 0))
+        asked = [r for c in calls for r in c if r.tag == ecot.MOVE_REASONING]
+        assert asked and all(r.prompt_ids[-1] == mr for r in asked)
+    finally:
+        sched.close()
+        sched_engine.close()

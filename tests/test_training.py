@@ -472,6 +472,36 @@ def test_side_weight_weighs_move_reasonings_side_words_only(tiny_data, capsys, t
              "side_weight = 0.0")
 
 
+def test_relation_weight_weighs_the_tokens_that_decide_which_sides_are_named(tiny_data, capsys,
+                                                                             tmp_path):
+    """--relation-weight: in "in front of, to the left of and below the gripper" the tokens
+    that decide which sides are named ("Ġto", ",", "Ġand", "Ġthe" after a phrase, and in "to
+    the", where it is the only continuation) weigh W in
+    MOVE REASONING only; none of them is a side id (those keep --side-weight's); a weight <= 0
+    is refused."""
+    import torch
+    from agent.reasoner.tokenizer import build_tokenizer
+    from agent.training.data import GROUP_INDEX, relation_token_ids, side_token_ids
+    from agent.training.loop import label_weights
+    tok = build_tokenizer()
+    rel, side = relation_token_ids(tok), side_token_ids(tok)
+    assert not set(rel) & set(side) and len(set(rel)) == len(rel)
+    text = " in front of, to the left of and below the gripper"
+    ids = tok.encode(text, add_special_tokens=False)
+    pieces = [tok.decode([i]) for i in ids if i in rel]
+    assert pieces == [",", " to", " the", " and", " the"], pieces  # "to the left of"'s too
+    mr, sub = GROUP_INDEX[ecot.MOVE_REASONING], GROUP_INDEX[ecot.SUBTASK]
+    labels = torch.tensor([ids + ids])
+    groups = torch.tensor([[mr] * len(ids) + [sub] * len(ids)])
+    w = label_weights(labels, groups, 1.0, side, 2.0, rel, 3.0)[0].tolist()
+    expect = [3.0 if i in rel else 2.0 if i in side else 1.0 for i in ids]
+    assert w == expect + [1.0] * len(ids)
+    from agent.training.cli import run
+    assert run(_args(tiny_data, tmp_path / "rel", steps=2, relation_weight=3.0)) == 0
+    _refused(capsys, _args(tiny_data, tmp_path / "zero", steps=1, relation_weight=0.0),
+             "relation_weight = 0.0")
+
+
 def test_patch_labels_give_every_box_its_patches_and_the_smallest_wins():
     from agent.training.data import patch_labels, visible_boxes
     trace = ecot.format_trace([(ecot.TASK, "put the red cube in the bowl"),
@@ -723,6 +753,60 @@ def test_the_free_running_check_lets_the_layout_heads_write_the_boxes(tmp_path, 
         free_running_error(str(bare), str(root), [0], heads=True)
     with pytest.raises(ValueError, match="force_upto"):
         free_running_error(ckpt, str(root), [0], heads=True, force_upto=ecot.SUBTASK)
+
+
+def test_the_free_running_check_opens_move_reasoning_with_the_relation_head(tmp_path,
+                                                                             monkeypatch):
+    """`relation` (with `heads`): the model writes up to the MOVE REASONING tag, the relation
+    head's opening for the SUBTASK it wrote follows, then the model writes the rest. The model
+    is made to write the SUBTASK at once (it is barely trained); the heads are a stand-in that
+    reads the demonstration's layout; the relation head is a real one (untrained)."""
+    import torch
+
+    from agent.reasoner.models import heads as H
+    from agent.reasoner.models.relation import RelationHead, relation_opening
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.training.cli import run
+    from agent.training.metrics import free_running_error
+    from transformers import PreTrainedTokenizerFast
+    root = _trace_data(tmp_path / "d", [_FLIP_TRACE])
+    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", box_weight=0.5,
+                     point_weight=1.0)) == 0
+    ckpt = str(tmp_path / "m" / "export")
+    with pytest.raises(ValueError, match="relation head"):
+        free_running_error(ckpt, str(root), [0], heads=True, relation=True)
+    RelationHead().save(ckpt, {"data": "none"})
+    truth = H.Layout(tuple(ecot.parse_boxes(ecot.parse_trace(_FLIP_TRACE).get(ecot.VISIBLE))),
+                     (120, 90))
+    monkeypatch.setattr(H.OrderedHeads, "read", lambda self, tokens: truth)
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
+    mr, sub = (tok.convert_tokens_to_ids(t) for t in (ecot.MOVE_REASONING, ecot.SUBTASK))
+    subtask = [sub] + tok.encode(" Move to the red cube.", add_special_tokens=False) + [mr]
+    load, calls = TwinPolicy.load, []
+
+    def scripted(*a, **kw):
+        model = load(*a, **kw)
+        generate = model.llm.generate
+
+        def gen(**g):
+            calls.append(g["inputs_embeds"].shape[1])
+            eos = g["eos_token_id"]
+            if isinstance(eos, list) and eos[0] == mr:  # the second stage: up to MOVE REASONING
+                return torch.tensor([subtask])
+            if isinstance(eos, list):  # the first: up to VISIBLE OBJECTS
+                return torch.tensor([[eos[0]]])
+            return generate(**g)
+        model.llm.generate = gen
+        return model
+    monkeypatch.setattr(TwinPolicy, "load", scripted)
+    got = free_running_error(ckpt, str(root), [0], max_steps=1, max_new_tokens=4, heads=True,
+                             relation=True)
+    assert got["subtask_acc"] == 1.0
+    text = relation_opening(RelationHead.load(ckpt), truth, "Move to the red cube.",
+                            np.zeros(3))
+    assert text.startswith("The red cube is ")
+    opening = tok.encode(" " + text, add_special_tokens=False)
+    assert calls[2] - calls[1] == len(subtask) + len(opening)
 
 
 def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):

@@ -58,6 +58,17 @@ def relation_words(text: str) -> tuple[str | None, ...]:
     return tuple(out)
 
 
+def relation_phrase(sides) -> str:
+    """MOVE REASONING's relation for one side per axis of `RELATION_PAIRS` (-1: the negative
+    side's words, +1: the positive's, 0: neither): "in front of, to the left of and below";
+    "at" when no side is named (sim_twin/annotate.py labels with it, the relation head writes
+    with it)."""
+    words = [pair[1] if s > 0 else pair[0] for s, pair in zip(sides, RELATION_PAIRS) if s]
+    if not words:
+        return "at"
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
 def same_sides(said: str, meant: str) -> tuple[bool | None, ...]:
     """Per axis of `RELATION_PAIRS`: whether MOVE REASONING text `said` names the side that
     `meant` names (None where `meant` names neither)."""

@@ -79,6 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="training-loss weight of MOVE REASONING's side words (the token telling "
                         "left from right, behind from in front, below from above; 1: as any "
                         "trace token)")
+    p.add_argument("--relation-weight", type=float, default=TrainConfig.relation_weight,
+                   help="training-loss weight of the tokens of MOVE REASONING that decide which "
+                        "sides its relation names (\"to\" of \"to the left of\", \",\" and "
+                        "\" and\" after a phrase, \"at\"; 1: as any trace token)")
     p.add_argument("--number-embed", type=float, default=TrainConfig.number_embed,
                    metavar="SCALE",
                    help="add to each number token's embedding (\"156\", \"Ġ156\") the sines "

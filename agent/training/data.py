@@ -350,6 +350,25 @@ def side_token_ids(tokenizer) -> tuple[int, ...]:
     return tuple(out)
 
 
+def relation_token_ids(tokenizer) -> tuple[int, ...]:
+    """The ids that decide WHICH sides MOVE REASONING's relation names, where `side_token_ids`
+    decide which of a pair: each phrase's first token and "at"'s (the none relation), and
+    what may follow a phrase ("," / " and": another phrase; " the": the end, " the gripper"),
+    less the side ids ("Ġbehind" / "Ġin", "Ġbelow" / "Ġa" tell a pair's sides apart as well).
+    For the sideways axis that is "Ġto" of "to the left of", which the side ids leave out: in
+    "in front of, to the left of and below", whether a y side is named at all is "," against
+    " and" after "of", then "Ġto" against "Ġbelow" (session 25's closed-loop error: no side
+    named where the label names one)."""
+    phrases = [w for pair in ecot.RELATION_PAIRS for w in pair] + ["at", ",", "and", "the"]
+    side = set(side_token_ids(tokenizer))
+    out: list[int] = []
+    for w in phrases:
+        first = tokenizer.encode(w if w == "," else " " + w, add_special_tokens=False)[0]
+        if first not in side and first not in out:
+            out.append(first)
+    return tuple(out)
+
+
 def decode_image(blob: bytes) -> np.ndarray:
     from PIL import Image
     return np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), dtype=np.uint8)

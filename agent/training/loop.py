@@ -82,6 +82,9 @@ class TrainConfig:
     side_weight: float = 1.0     # training-loss weight of MOVE REASONING's side words (the
                                  # token that tells "left" from "right", data.side_token_ids;
                                  # session 14); the validation loss keeps 1
+    relation_weight: float = 1.0  # the same for the tokens that decide which sides MOVE
+                                 # REASONING's relation names (data.relation_token_ids: "Ġto",
+                                 # ",", " and", ...; session 26)
     number_embed: float = 0.0    # add to each number token's embedding row (tied: its output
                                  # row too) the sines and cosines of its value, this many times
                                  # the rows' mean norm (0: off; session 14): "156 > 128" becomes
@@ -140,16 +143,18 @@ def native_bf16() -> bool:
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
-def label_weights(labels, groups, action_weight: float, side_ids=(), side_weight: float = 1.0):
+def label_weights(labels, groups, action_weight: float, side_ids=(), side_weight: float = 1.0,
+                  relation_ids=(), relation_weight: float = 1.0):
     """Each label's loss weight: 0 where ignored, `action_weight` on the ACTION group's,
-    `side_weight` on a side word (`side_ids`) of MOVE REASONING's, 1 elsewhere."""
+    `side_weight` on a side word (`side_ids`) of MOVE REASONING's, `relation_weight` on its
+    tokens that decide which sides are named (`relation_ids`), 1 elsewhere."""
     import torch
     w = (labels != D.IGNORE).float()
     w = w * torch.where(groups == D.GROUP_INDEX[ecot.ACTION], action_weight, 1.0)
-    if side_ids and side_weight != 1.0:
-        side = torch.isin(labels, torch.tensor(side_ids)) & (
-            groups == D.GROUP_INDEX[ecot.MOVE_REASONING])
-        w = w * torch.where(side, side_weight, 1.0)
+    move = groups == D.GROUP_INDEX[ecot.MOVE_REASONING]
+    for ids, weight in ((side_ids, side_weight), (relation_ids, relation_weight)):
+        if ids and weight != 1.0:
+            w = w * torch.where(torch.isin(labels, torch.tensor(ids)) & move, weight, 1.0)
     return w
 
 
@@ -178,7 +183,7 @@ def number_targets(tokenizer, sigma_px: float):
 
 
 def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_weight: float = 1.0,
-           numbers=None):
+           numbers=None, relation_ids=(), relation_weight: float = 1.0):
     """(weighted mean loss, per-group CE sums, per-group counts, tokens run). `numbers`
     (`number_targets`' pair): the coordinates' number labels are trained toward their soft
     rows instead; the per-group sums stay the plain cross-entropy."""
@@ -193,7 +198,8 @@ def losses(model, batch, action_weight: float, bf16: bool, side_ids=(), side_wei
     ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1),
                          ignore_index=D.IGNORE, reduction="none").view_as(labels)
     valid = labels != D.IGNORE
-    w = label_weights(labels, groups, action_weight, side_ids, side_weight)
+    w = label_weights(labels, groups, action_weight, side_ids, side_weight, relation_ids,
+                      relation_weight)
     trained = ce
     if numbers is not None:
         is_number, soft = numbers
@@ -281,6 +287,10 @@ class Trainer:
             raise ValueError(f"side_weight = {cfg.side_weight}: a loss weight is > 0 (1: as "
                              "every other trace token)")
         self.side_ids = D.side_token_ids(tokenizer) if cfg.side_weight != 1.0 else ()
+        if not cfg.relation_weight > 0:
+            raise ValueError(f"relation_weight = {cfg.relation_weight}: a loss weight is > 0 "
+                             "(1: as every other trace token)")
+        self.relation_ids = D.relation_token_ids(tokenizer) if cfg.relation_weight != 1.0 else ()
         if not cfg.number_embed >= 0:
             raise ValueError(f"number_embed = {cfg.number_embed}: a scale is >= 0 (0: off)")
         if cfg.number_embed > 0:
@@ -513,7 +523,8 @@ class Trainer:
         else:
             loss, sums, counts, tokens = losses(self.model, batch, self.cfg.action_weight,
                                                 self.cfg.bf16, self.side_ids,
-                                                self.cfg.side_weight, self.numbers)
+                                                self.cfg.side_weight, self.numbers,
+                                                self.relation_ids, self.cfg.relation_weight)
             total = loss
             if self.aux is not None:
                 extra, self.last_aux = self.aux_losses(batch)

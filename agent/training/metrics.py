@@ -67,7 +67,8 @@ def action_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: in
 def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_steps: int = 48,
                        max_new_tokens: int = 400, force_upto: str | None = None,
                        first_steps: int = 0, flip_sides: bool = False,
-                       flip_full: bool = False, heads: bool = False) -> dict:
+                       flip_full: bool = False, heads: bool = False,
+                       relation: bool = False) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -94,7 +95,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     point, as the reasoner does with them (agent/reasoner/models/heads.py): the model writes
     up to the VISIBLE OBJECTS tag, the heads' boxes follow (and the gripper's opening where
     GRIPPER POSITION comes next), then the model writes the rest; the box figures then score
-    the heads."""
+    the heads. `relation` (with `heads`): the checkpoint's relation head opens MOVE REASONING
+    with the side of the SUBTASK's object, as the reasoner does with it
+    (agent/reasoner/models/relation.py): the model writes up to the MOVE REASONING tag, the
+    opening follows, the model writes the rest."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -102,6 +106,13 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
     layout_heads = checkpoint_heads(ckpt_dir) if heads else None
+    relation_head = None
+    if relation:
+        from agent.reasoner.models.relation import RelationHead, relation_opening
+        relation_head = RelationHead.load(ckpt_dir) if heads else None
+        if relation_head is None:
+            raise ValueError(f"relation: needs heads and a relation head in {ckpt_dir} (fit one "
+                             "with `python -m agent.training.relation`)")
     if heads and (force_upto or flip_sides):
         raise ValueError("heads: the heads write the boxes; it does not take force_upto or "
                          "flip_sides")
@@ -160,9 +171,18 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                 pad_token_id=tok.pad_token_id)[0].tolist()
             if layout_heads is not None:  # the model up to VISIBLE OBJECTS, then the heads'
                 forced = generate(prompt, [enc.tag_id[ecot.VISIBLE], tok.eos_token_id])
+                lay = layout_heads.read(model.vision(pixels)[0])
                 if forced[-1:] == [enc.tag_id[ecot.VISIBLE]]:
-                    forced += heads_ids(layout_heads.read(model.vision(pixels)[0]), enc)
+                    forced += heads_ids(lay, enc)
                 prompt += forced
+                if relation_head is not None:  # up to MOVE REASONING, then the head's opening
+                    more = generate(prompt, [enc.tag_id[ecot.MOVE_REASONING], tok.eos_token_id])
+                    if more[-1:] == [enc.tag_id[ecot.MOVE_REASONING]]:
+                        sub = ecot.parse_trace(tok.decode(forced + more)).get(ecot.SUBTASK)
+                        text = relation_opening(relation_head, lay, sub or "", s.state[:3])
+                        more += tok.encode(" " + text, add_special_tokens=False) if text else []
+                    forced += more
+                    prompt += more
             out = generate(prompt, tok.eos_token_id)
             out = forced + out
             k = out.index(action_id) if action_id in out else len(out)
@@ -326,6 +346,10 @@ def main(argv=None) -> int:
                    help="the checkpoint's layout heads alone against the demonstrations' boxes "
                         "and gripper pixel; with --free: they write VISIBLE OBJECTS and the "
                         "gripper's first point, as the reasoner does with them")
+    p.add_argument("--relation", action="store_true",
+                   help="with --free --heads: the checkpoint's relation head opens MOVE "
+                        "REASONING (the subtask's object's side of the gripper), as the reasoner "
+                        "does with it")
     args = p.parse_args(argv)
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
@@ -335,6 +359,8 @@ def main(argv=None) -> int:
         p.error("--flip-sides scores the free-running check: add --free and --force-upto")
     if args.flip_full and not args.flip_sides:
         p.error("--flip-full is a kind of --flip-sides: add --flip-sides")
+    if args.relation and not (args.free and args.heads):
+        p.error("--relation opens the free-running check's MOVE REASONING: add --free --heads")
     if args.free:
         try:
             print(json.dumps(free_running_error(args.checkpoint, args.data, idx,
@@ -342,7 +368,8 @@ def main(argv=None) -> int:
                                                 first_steps=args.first_steps,
                                                 flip_sides=args.flip_sides,
                                                 flip_full=args.flip_full,
-                                                heads=args.heads)))
+                                                heads=args.heads,
+                                                relation=args.relation)))
         except ValueError as e:
             p.error(str(e))
     elif args.heads:

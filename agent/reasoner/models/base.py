@@ -126,6 +126,9 @@ class PolicyModel:
     # GRIPPER POSITION's points as trained (config.json's "gripper_points"; 0: the recorded
     # path). With 1 the heads write that step whole, else its opening.
     gripper_points: int = 0
+    # The relation head (models/relation.py, with the layout heads): MOVE REASONING's opening,
+    # the subtask's object's side of the gripper; None: the decoder writes the whole step.
+    relate: object = None
 
     @property
     def bos_id(self) -> int:
@@ -149,22 +152,35 @@ class PolicyModel:
         return self.images.add(self.encoder(rgb224, proprio if self.proprio_dims else None),
                                rgb224)
 
-    def written_steps(self, rgb224: np.ndarray) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    def content_ids(self, text: str) -> list[int]:
+        """A step's content as trained: `" " + text` tokenised; none for an empty step."""
+        return list(self.tokenizer.encode(" " + text, add_special_tokens=False)) if text else []
+
+    def written_steps(self, rgb224: np.ndarray, layout=None
+                      ) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
         """(whole, opening): what the layout heads write for this frame, as content ids. `whole`:
         steps written entirely (VISIBLE OBJECTS), no request; `opening`: the first tokens of a
         step the decoder goes on with (GRIPPER POSITION's `[x, y,`; the whole `[x, y]` for a
-        checkpoint trained on one point, in `whole`). Both empty without heads."""
+        checkpoint trained on one point, in `whole`). Both empty without heads. `layout`: the
+        frame's, where the caller has read it already."""
         if self.read_layout is None:
             return {}, {}
-        lay = self.read_layout(rgb224)
-        enc = lambda text: list(self.tokenizer.encode(" " + text, add_special_tokens=False)) \
-            if text else []  # noqa: E731 (an empty step has no content ids, as trained)
-        whole = {ecot.VISIBLE: enc(lay.visible_text())}
+        lay = self.read_layout(rgb224) if layout is None else layout
+        whole = {ecot.VISIBLE: self.content_ids(lay.visible_text())}
         if not lay.gripper_px:
             return whole, {}
         if self.gripper_points == 1:
-            return {**whole, ecot.GRIPPER: enc(lay.gripper_text())}, {}
-        return whole, {ecot.GRIPPER: enc(lay.gripper_prefix())}
+            return {**whole, ecot.GRIPPER: self.content_ids(lay.gripper_text())}, {}
+        return whole, {ecot.GRIPPER: self.content_ids(lay.gripper_prefix())}
+
+    def relation_ids(self, layout, subtask_ids: list[int], proprio) -> list[int]:
+        """MOVE REASONING's opening from the relation head for this frame's `layout` under the
+        trace's SUBTASK (content ids), as content ids; [] where the decoder writes it all."""
+        if self.relate is None or layout is None:
+            return []
+        from .relation import relation_opening
+        return self.content_ids(relation_opening(self.relate, layout, self.decode(subtask_ids),
+                                                 proprio))
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

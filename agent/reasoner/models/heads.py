@@ -32,13 +32,14 @@ Boxes and points are in the 256 x 256 label frame, as the traces' (sim_twin/anno
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
+
+from .parts import load_part, save_part
 
 HEADS_FILE = "heads.safetensors"
 LABEL_PX = 256       # the traces' pixel frame
@@ -148,27 +149,17 @@ class LayoutHeads(nn.Module):
         """Writes `heads.safetensors` and config.json's "heads" entry into a checkpoint.
         `order`: the object classes in the order the traces list them (the decoder was trained
         on that order; `Layout.objects` is sorted by it)."""
-        from safetensors.torch import save_file
-        d = Path(ckpt_dir)
-        save_file({k: v.detach().contiguous().float() for k, v in self.state_dict().items()},
-                  str(d / HEADS_FILE))
-        meta = json.loads((d / "config.json").read_text())
-        meta["heads"] = {"classes": self.classes, "grid": self.grid,
-                         "width": int(self.box.in_features),
-                         "order": list(order or self.classes[:-1])}
-        (d / "config.json").write_text(json.dumps(meta, indent=2))
+        save_part(ckpt_dir, HEADS_FILE, self, "heads",
+                  {"classes": self.classes, "grid": self.grid, "width": int(self.box.in_features),
+                   "order": list(order or self.classes[:-1])})
 
     @classmethod
     def load(cls, ckpt_dir: str | Path) -> "OrderedHeads | None":
         """The checkpoint's layout heads, or None where it has none."""
-        from safetensors.torch import load_file
-        d = Path(ckpt_dir)
-        meta = json.loads((d / "config.json").read_text()).get("heads")
-        if meta is None:
+        part = load_part(ckpt_dir, HEADS_FILE, "heads")
+        if part is None:
             return None
-        if not (d / HEADS_FILE).is_file():
-            raise ValueError(f"{d}: config.json names layout heads, but {HEADS_FILE} is missing")
-        state = load_file(str(d / HEADS_FILE))
+        meta, state = part
         heads = cls(meta["width"], meta["classes"], meta["grid"], near="near.weight" in state)
         heads.load_state_dict(state)
         return OrderedHeads(heads.eval(), meta.get("order", meta["classes"][:-1]))

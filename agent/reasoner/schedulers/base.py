@@ -84,7 +84,22 @@ class Ctx:
         # The layout heads' steps for this frame (a checkpoint with heads, models/heads.py):
         # `written` steps take no request and replace any cached content in every prompt;
         # an `opening` starts its step's request, the decoder going on from it.
-        self.written, self.opening = self.policy.written_steps(obs.rgb224)
+        read = self.policy.read_layout
+        self.layout = read(obs.rgb224) if read is not None else None
+        self.written, self.opening = self.policy.written_steps(obs.rgb224, self.layout)
+        self._openings: dict[str, list[int]] = {}  # each tag's opening as last asked for
+
+    def opening_for(self, tag: str, steps: Steps) -> list[int]:
+        """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or
+        for MOVE REASONING with a relation head (models/relation.py) the relation of the
+        SUBTASK that `steps` hold. `content` prepends the same to what is generated."""
+        ids = self.opening.get(tag, [])
+        if tag == ecot.MOVE_REASONING and self.policy.relate is not None:
+            subtask = next((c for t, c in steps if t == ecot.SUBTASK), None)
+            if subtask is not None:
+                ids = self.policy.relation_ids(self.layout, subtask, self.obs.proprio)
+        self._openings[tag] = ids
+        return ids
 
     def tag_ids(self, tag: str) -> list[int]:
         return list(self.policy.tag_ids[tag])
@@ -96,7 +111,7 @@ class Ctx:
             if t == tag:
                 break
             ids += self.tag_ids(t) + self.written.get(t, content)
-        return ids + self.tag_ids(tag) + self.opening.get(tag, [])
+        return ids + self.tag_ids(tag) + self.opening_for(tag, steps)
 
     def request(self, ids: list[int], tag: str) -> GenRequest:
         if self.s.budget is not None:  # forced length: exactly this many tokens
@@ -105,12 +120,12 @@ class Ctx:
         return GenRequest(tuple(ids), NATURAL_CAP_TOKENS[tag], stops, tag)
 
     def content(self, result: GenResult, tag: str = "") -> list[int]:
-        """The step's content ids: its opening (if the heads wrote one) and what was generated,
-        the stop id dropped."""
+        """The step's content ids: its opening (the heads' or the relation head's, as its
+        request was built with) and what was generated, the stop id dropped."""
         ids = list(result.ids)
         if ids and self.s.budget is None and ids[-1] in self.policy.stop_ids():
             ids.pop()
-        return self.opening.get(tag, []) + ids
+        return self._openings.get(tag, self.opening.get(tag, [])) + ids
 
     def written_stats(self, tag: str) -> StepStats:
         """A step the layout heads wrote: its text, nothing generated."""

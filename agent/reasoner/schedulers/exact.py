@@ -91,7 +91,7 @@ class FastExact(Scheduler):
                 steps.append((tag, ctx.written[tag]))
                 stats.append(ctx.written_stats(tag))
                 continue
-            opening = ctx.opening.get(tag, [])
+            opening = ctx.opening_for(tag, steps)
             if opening:
                 session.force(opening)
             out, forwards, accepted = self._gen_step(session, ctx, tag, history, len(opening))
