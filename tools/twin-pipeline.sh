@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# The twin policy's research pipeline, end to end and resumable (docs/training.md, sessions
+# 21-28): the expert's recordings, the conv tower with its layout heads, the decoder on the
+# frozen tower, the relation head, the free-running check and the closed loop.
+#
+#   tools/twin-pipeline.sh DATA_DIR [STAGE...]      # stages: record tower decoder relation check loop
+#
+# The recordings and training runs skip what is already done (a recording moves into place only
+# when complete, a training run resumes from its state.pt), so after a crash or a restart with the
+# disk kept the same command carries on; the relation fit and the checks (seconds) are redone. A finished training run is marked done (DATA_DIR/RUN/done): delete its
+# directory to train it again with other steps. Figures land in DATA_DIR/*.json, *.txt and
+# DATA_DIR/pipeline.log.
+# Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+D=${1:?usage: tools/twin-pipeline.sh DATA_DIR [record|tower|decoder|relation|check|loop ...]}
+shift
+STAGES=${*:-record tower decoder relation check loop}
+for stage in $STAGES; do
+  case $stage in record|tower|decoder|relation|check|loop) ;;
+    *) echo "unknown stage '$stage' (record tower decoder relation check loop)" >&2; exit 2 ;;
+  esac
+done
+TOWER_STEPS=${TOWER_STEPS:-2400}
+DECODER_STEPS=${DECODER_STEPS:-1200}
+WORKERS=${WORKERS:-2}
+LOOP_EPISODES=${LOOP_EPISODES:-2}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$D"
+LOG="$D/pipeline.log"
+say() { echo "[$(date '+%F %T')] $*" | tee -a "$LOG"; }
+
+# record NAME ARGS...: an expert recording, written beside its place and moved in when complete.
+record() {
+  local name=$1; shift
+  if [ -d "$D/$name" ]; then say "record $name: there"; return; fi
+  rm -rf "$D/$name.partial"
+  say "record $name: $*"
+  python -m sim_twin.record --suite all --workers "$WORKERS" --no-progress --no-turn \
+    --out "$D/$name.partial" "$@" >>"$LOG" 2>&1
+  mv "$D/$name.partial" "$D/$name"
+}
+
+# train RUN ARGS...: a training run, resumed where its state.pt is; done when its export is.
+train() {
+  local run=$1; shift
+  if [ -f "$D/$run/export/config.json" ] && [ -f "$D/$run/done" ]; then
+    say "train $run: there"; return
+  fi
+  local resume=()
+  [ -f "$D/$run/state.pt" ] && resume=(--resume)
+  say "train $run ${resume[*]}"
+  python -m agent.training --out "$D/$run" --no-progress --ckpt-every 100 "${resume[@]}" "$@" \
+    >>"$LOG" 2>&1
+  touch "$D/$run/done"
+}
+
+TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
+TESTS="$D/descentw-test,$D/downfirst-test"
+CKPT="$D/dec/export"
+
+for stage in $STAGES; do
+  case $stage in
+    record)
+      record descentw-test --episodes 3 --seed 90000 --noise 1.0 --noise-kind descent-wide
+      record downfirst-test --episodes 3 --seed 91000 --down-first
+      record descent-b25 --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide
+      record downfirst-a15 --episodes 15 --seed 80000 --down-first
+      record descent-b75 --episodes 75 --seed 70025 --noise 1.0 --noise-kind descent-wide
+      record downfirst-a35 --episodes 35 --seed 80015 --down-first
+      ;;
+    tower)  # the conv tower and its layout heads, from the shipped checkpoint (vis-c / vis-e)
+      train vis --data "$TRAIN" --steps "$TOWER_STEPS" --batch-size 64 --warmup 100 --lr 1e-3 \
+        --vision-stem conv --init-from agent/reasoner/checkpoints/twin-v1 --box-weight 0.5 \
+        --state-weight 1.0 --point-weight 1.0 --shift-px 8 --shift-labels --proprio --vision-only
+      ;;
+    decoder)  # the decoder on the frozen tower (dec-z's flags); the export keeps the tower's heads
+      train dec --data "$D/descent-b25,$D/descent-b75,$D/downfirst-a15*2,$D/downfirst-a35*2" \
+        --steps "$DECODER_STEPS" --init-from "$D/vis/export" --vision-stem conv --freeze-vision \
+        --image-pos --order gripper-first --gripper-points 1 --shift-px 5 --shift-labels \
+        --proprio --lr 3e-4 --warmup 30 --side-weight 5 --relation-weight 5 --side-flip 0.5 \
+        --side-flip-full
+      ;;
+    relation)
+      say "relation head into $CKPT"
+      python -m agent.training.relation --data "$TRAIN" --checkpoint "$CKPT" --test "$TESTS" \
+        --no-progress >>"$LOG" 2>&1
+      ;;
+    check)  # the layout heads alone, then free-running with the relation head (descentw-test)
+      say "check $CKPT"
+      python -m agent.training.metrics --checkpoint "$CKPT" --data "$D/descentw-test" \
+        --episodes 0:12 --max-steps 96 --heads >"$D/check-heads.json" 2>>"$LOG"
+      python -m agent.training.metrics --checkpoint "$CKPT" --data "$D/descentw-test" \
+        --episodes 0:12 --max-steps 96 --free --heads --relation >"$D/check-free.json" 2>>"$LOG"
+      ;;
+    loop)  # closed loop under ecot on session 17's held-out layouts, scored against the expert
+      if [ ! -d "$D/dec-cl" ]; then
+        rm -rf "$D/dec-cl.partial"
+        say "closed loop: $LOOP_EPISODES episodes a suite"
+        python -m sim_twin.record --suite all --episodes "$LOOP_EPISODES" --seed 30000 \
+          --out "$D/dec-cl.partial" --policy "$CKPT" --policy-mode ecot --expert-prob 0 \
+          --workers "$WORKERS" --no-turn --no-progress >>"$LOG" 2>&1
+        mv "$D/dec-cl.partial" "$D/dec-cl"
+      fi
+      python -m sim_twin.agreement "$D/dec-cl" >"$D/dec-cl-agreement.txt" 2>>"$LOG"
+      say "closed loop scored: $D/dec-cl-agreement.txt"
+      ;;
+  esac
+done
+say "done: $STAGES"
