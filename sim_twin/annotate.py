@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.reasoner import ecot
+from agent.reasoner.plan import plan_steps, subtask_reason
 
 from .objects import spec
 
@@ -143,15 +144,8 @@ class Labeler:
         self.task_text = _sentence(episode.instruction)
 
     def _plan_steps(self, stage) -> list[str]:
-        o = self.noun[stage.object]
-        if stage.goal == "lift":
-            return [f"Move to the {o}", f"Grasp the {o}", f"Lift the {o}"]
-        p = self.noun.get(stage.place, spec(stage.place).name() if stage.place else "")
-        if stage.goal == "in":
-            return [f"Move to the {o}", f"Grasp the {o}", f"Move the {o} to the {p}",
-                    f"Release the {o} in the {p}"]
-        return [f"Move to the {o}", f"Grasp the {o}", f"Move the {o} over the {p}",
-                f"Place the {o} on the {p}"]
+        return plan_steps(stage.goal, self.noun[stage.object],
+                          self.noun.get(stage.place, spec(stage.place).name() if stage.place else ""))
 
     def label(self, records: list[StepRecord], planned_path: bool = False) -> list[str]:
         """`planned_path`: GRIPPER POSITION's next points are where the expert's labels lead
@@ -197,18 +191,8 @@ class Labeler:
         return ", ".join(parts)
 
     def _subtask_reason(self, stage, k: int, stage_index: int) -> str:
-        o = self.noun[stage.object]
-        p = self.noun.get(stage.place, "")
-        where = {"in": f"in the {p}", "on": f"on the {p}", "stack": f"on the {p}",
-                 "lift": "up"}[stage.goal]
-        done = "The first part of the task is done. " if stage_index > 0 else ""
-        return done + [
-            f"The {o} has to be grasped before it can be put {where}, and the gripper is not at it yet.",
-            f"The gripper has reached the {o}, so it can close around it and pick it up.",
-            (f"The {o} is held, so it can be carried over the {p}." if stage.goal != "lift"
-             else f"The {o} is held, so lifting it finishes the task."),
-            f"The {o} is over the {p}, so it can be lowered and let go {where}.",
-        ][k]
+        return subtask_reason(stage.goal, self.noun[stage.object], self.noun.get(stage.place, ""),
+                              k, stage_index)
 
     def _move_reason(self, stage, r: StepRecord, move: str) -> str:
         o = self.noun[stage.object]
