@@ -213,3 +213,57 @@ def test_without_a_relation_head_move_reasoning_has_no_opening(policy):
     finally:
         sched.close()
         sched_engine.close()
+
+
+@pytest.mark.parametrize("mode", ["ecot", "ecot-5step", "ecot-async", "fast", "fast-async",
+                                  "fast-exact"])
+def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monkeypatch):
+    """With a stage head (models/stage.py) SUBTASK REASONING and SUBTASK are written steps of
+    every frame once the trace (or the cached one) holds a PLAN: no request for them, every
+    prompt holds the head's text, and the relation head reads the head's SUBTASK. The head's
+    reading is a stand-in here: the seam is under test."""
+    from dataclasses import replace
+
+    from agent.reasoner.models import relation, stage
+    plans, subtasks = [], []
+
+    def steps(head, layout, plan_text, proprio):
+        plans.append(plan_text)
+        return {ecot.SUBTASK_REASONING: "The gripper has reached the bowl.",
+                ecot.SUBTASK: "Grasp the bowl."}
+
+    def opening(head, layout, subtask, proprio):
+        subtasks.append(subtask)
+        return ""
+
+    monkeypatch.setattr(stage, "stage_steps", steps)
+    monkeypatch.setattr(relation, "relation_opening", opening)
+    p = replace(policy, stage=stage.StageHead(), relate=relation.RelationHead())
+    eng = make_engine("transformers", p)
+    sched = make_scheduler(mode, eng, SHORT)
+    want = {ecot.SUBTASK_REASONING: p.content_ids("The gripper has reached the bowl."),
+            ecot.SUBTASK: p.content_ids("Grasp the bowl.")}
+    fs = frames(3)
+    try:
+        with spied(eng) as calls:
+            ds = [sched.step(Observation(f, INSTRUCTION, t, proprio=(0.5, 0.0, 0.3, 1.0)))
+                  for t, f in enumerate(fs)]
+            if hasattr(sched, "drain"):
+                sched.drain()
+        for d in ds:
+            got = dict(d.steps)
+            assert {t: got[t] for t in want} == want
+        written = [s for d in ds for s in d.stats if s.tag in want]
+        assert written and all(s.extra.get("written_by") == "stage head" for s in written)
+        assert plans and all(isinstance(t, str) for t in plans)
+        assert not subtasks or set(subtasks) == {"Grasp the bowl."}
+        asked = [r for c in calls for r in c]
+        assert not any(r.tag in want for r in asked)
+        sub = p.tag_ids[ecot.SUBTASK][0]
+        for r in asked:  # a prompt past SUBTASK holds the head's text after its tag
+            if sub in r.prompt_ids:
+                i = r.prompt_ids.index(sub) + 1
+                assert list(r.prompt_ids[i:i + len(want[ecot.SUBTASK])]) == want[ecot.SUBTASK]
+    finally:
+        sched.close()
+        eng.close()

@@ -129,6 +129,9 @@ class PolicyModel:
     # The relation head (models/relation.py, with the layout heads): MOVE REASONING's opening,
     # the subtask's object's side of the gripper; None: the decoder writes the whole step.
     relate: object = None
+    # The stage head (models/stage.py, with the layout heads): SUBTASK REASONING and SUBTASK
+    # read off the heads' numbers and the arm's state; None: the decoder writes them.
+    stage: object = None
 
     @property
     def bos_id(self) -> int:
@@ -181,6 +184,15 @@ class PolicyModel:
         from .relation import relation_opening
         return self.content_ids(relation_opening(self.relate, layout, self.decode(subtask_ids),
                                                  proprio))
+
+    def stage_ids(self, layout, plan_ids: list[int], proprio) -> dict[str, list[int]]:
+        """SUBTASK REASONING's and SUBTASK's content ids from the stage head for this frame's
+        `layout` under the trace's PLAN (content ids); {} where the decoder writes them."""
+        if self.stage is None or layout is None:
+            return {}
+        from .stage import stage_steps
+        return {tag: self.content_ids(text) for tag, text in
+                stage_steps(self.stage, layout, self.decode(plan_ids), proprio).items()}
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

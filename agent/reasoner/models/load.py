@@ -49,7 +49,7 @@ def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
     loader = LOADERS[layout_of(ckpt)]
     policy = loader(ckpt, DTYPES[dtype], device, quantize)
     if not layout_heads:
-        policy.read_layout, policy.relate = None, None
+        policy.read_layout, policy.relate, policy.stage = None, None, None
     stats_file = ckpt / "dataset_statistics.json"
     policy.stats = load_stats(stats_file, unnorm_key) if stats_file.is_file() else None
     policy.tag_ids = tag_token_ids(policy.tokenizer)
@@ -106,8 +106,11 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
 
     from .heads import LayoutHeads
     from .relation import RelationHead
+    from .stage import StageHead
     heads = LayoutHeads.load(ckpt)
-    relate = RelationHead.load(ckpt) if heads is not None else None  # it reads the heads' boxes
+    # The relation and stage heads read the layout heads' boxes.
+    relate = RelationHead.load(ckpt) if heads is not None else None
+    stage = StageHead.load(ckpt) if heads is not None else None
 
     def read_layout(rgb: np.ndarray):
         return heads.read(tower(rgb)[0].cpu())
@@ -119,7 +122,8 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
                        llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
                        proprio_mean=model.cfg.proprio_mean,
                        read_layout=read_layout if heads is not None else None,
-                       gripper_points=twin_gripper_points(ckpt), relate=relate)
+                       gripper_points=twin_gripper_points(ckpt), relate=relate,
+                       stage=stage)
 
 
 def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:

@@ -87,7 +87,22 @@ class Ctx:
         read = self.policy.read_layout
         self.layout = read(obs.rgb224) if read is not None else None
         self.written, self.opening = self.policy.written_steps(obs.rgb224, self.layout)
+        self.written_by = {tag: "heads" for tag in self.written}
         self._openings: dict[str, list[int]] = {}  # each tag's opening as last asked for
+        self._staged = False
+
+    def write_stage(self, steps: Steps) -> None:
+        """With a stage head (models/stage.py): SUBTASK REASONING and SUBTASK become written
+        steps of this frame once `steps` (this trace so far, or the cached one) hold a PLAN.
+        Called before each step is asked for; the first PLAN seen decides."""
+        if self.policy.stage is None or self._staged:
+            return
+        plan = next((c for t, c in steps if t == ecot.PLAN), None)
+        if plan is None:
+            return
+        self._staged = True
+        for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio).items():
+            self.written[tag], self.written_by[tag] = ids, "stage head"
 
     def opening_for(self, tag: str, steps: Steps) -> list[int]:
         """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or
@@ -128,8 +143,9 @@ class Ctx:
         return self._openings.get(tag, self.opening.get(tag, [])) + ids
 
     def written_stats(self, tag: str) -> StepStats:
-        """A step the layout heads wrote: its text, nothing generated."""
-        return StepStats(tag, self.policy.decode(self.written[tag]), extra={"written_by": "heads"})
+        """A step the layout or stage heads wrote: its text, nothing generated."""
+        return StepStats(tag, self.policy.decode(self.written[tag]),
+                         extra={"written_by": self.written_by[tag]})
 
     def with_written(self, steps: Steps) -> Steps:
         """`steps` with this frame's written steps in place of their cached content."""

@@ -86,7 +86,8 @@ class FastExact(Scheduler):
         for k, tag in enumerate(tags):
             n0, t0 = self.engine.tokens_processed(), _now()
             history = [i for _, c in steps for i in c]
-            if tag in ctx.written:  # the layout heads wrote it: forced, nothing generated
+            ctx.write_stage(steps)
+            if tag in ctx.written:  # the layout or stage heads wrote it: forced, nothing generated
                 session.force(ctx.written[tag] + ctx.tag_ids(tags[k + 1]))
                 steps.append((tag, ctx.written[tag]))
                 stats.append(ctx.written_stats(tag))

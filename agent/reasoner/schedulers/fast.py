@@ -57,7 +57,8 @@ class Fast(Scheduler):
         if not self._prev:
             steps = run_steps(ctx, self.order, [], stats)
             action = run_action(ctx, steps, stats)
-        else:  # the layout heads' steps (ctx.written) need no request
+        else:  # the layout and stage heads' steps (ctx.written) need no request
+            ctx.write_stage(self._prev)
             asked = [t for t in self.order if t not in ctx.written]
             tags = asked + [ecot.ACTION]
             if self.warm and ctx.s.engine.admits_in_order:
@@ -139,6 +140,7 @@ class FastAsync(Scheduler):
         with self._lock:
             cache, epoch, idle = list(self._cache), self._epoch, self._inflight == 0
             patient = idle or time.monotonic() - self._refresh_t0 < REFRESH_PATIENCE_S
+        ctx.write_stage(cache)
         if not cache:  # first step of an episode: the sequential trace fills R^c
             steps = run_steps(ctx, self.order, [], stats)
             with self._lock:

@@ -18,7 +18,8 @@ def run_steps(ctx: Ctx, tags, steps: Steps, stats: list, keep: dict | None = Non
     """Generates `tags` in order after `steps`; a tag in `keep` reuses that content instead."""
     steps = list(steps)
     for tag in tags:
-        if tag in ctx.written:  # the layout heads wrote it for this frame
+        ctx.write_stage(steps)
+        if tag in ctx.written:  # the layout (or stage) heads wrote it for this frame
             steps.append((tag, ctx.written[tag]))
             stats.append(ctx.written_stats(tag))
             continue
