@@ -809,6 +809,62 @@ def test_the_free_running_check_opens_move_reasoning_with_the_relation_head(tmp_
     assert calls[2] - calls[1] == len(subtask) + len(opening)
 
 
+def test_the_free_running_check_lets_the_stage_head_write_the_subtask(tmp_path, monkeypatch):
+    """`stage` (with `heads`): the model writes up to the SUBTASK REASONING tag, the stage
+    head's two steps for the PLAN it wrote follow (with the next tag), then the model writes the
+    rest, and SUBTASK is scored on the head's. The model is made to write the PLAN at once; the
+    heads are a stand-in that reads the demonstration's layout; the stage head is real
+    (untrained)."""
+    import torch
+
+    from agent.reasoner.models import heads as H
+    from agent.reasoner.models.stage import StageHead, stage_steps
+    from agent.reasoner.models.twin import TwinPolicy
+    from agent.training.cli import run
+    from agent.training.metrics import free_running_error
+    from transformers import PreTrainedTokenizerFast
+    root = _trace_data(tmp_path / "d", [_FLIP_TRACE])
+    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", box_weight=0.5,
+                     point_weight=1.0)) == 0
+    ckpt = str(tmp_path / "m" / "export")
+    with pytest.raises(ValueError, match="stage head"):
+        free_running_error(ckpt, str(root), [0], heads=True, stage=True)
+    StageHead().save(ckpt, {"data": "none"})
+    truth = H.Layout(tuple(ecot.parse_boxes(ecot.parse_trace(_FLIP_TRACE).get(ecot.VISIBLE))),
+                     (120, 90))
+    monkeypatch.setattr(H.OrderedHeads, "read", lambda self, tokens: truth)
+    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
+    tag = {t: tok.convert_tokens_to_ids(t) for t in ecot.TAGS}
+    plan = "1. Move to the red cube. 2. Grasp the red cube. 3. Move the red cube to the bowl. " \
+           "4. Release the red cube in the bowl."
+    first = [tag[ecot.PLAN]] + tok.encode(" " + plan, add_special_tokens=False) + [tag[ecot.VISIBLE]]
+    load, calls = TwinPolicy.load, []
+
+    def scripted(*a, **kw):
+        model = load(*a, **kw)
+        generate = model.llm.generate
+
+        def gen(**g):
+            calls.append(g["inputs_embeds"].shape[1])
+            eos = g["eos_token_id"]
+            if isinstance(eos, list) and eos[0] == tag[ecot.SUBTASK_REASONING]:
+                return torch.tensor([[eos[0]]])  # the second: at once to SUBTASK REASONING
+            if isinstance(eos, list):  # the first: the PLAN, up to VISIBLE OBJECTS
+                return torch.tensor([first])
+            return generate(**g)
+        model.llm.generate = gen
+        return model
+    monkeypatch.setattr(TwinPolicy, "load", scripted)
+    got = free_running_error(ckpt, str(root), [0], max_steps=1, max_new_tokens=4, heads=True,
+                             stage=True)
+    written = stage_steps(StageHead.load(ckpt), truth, plan, np.zeros(4))
+    assert set(written) == {ecot.SUBTASK_REASONING, ecot.SUBTASK}
+    assert got["subtask_acc"] == float(written[ecot.SUBTASK] == "Move to the red cube.")
+    ids = lambda text: tok.encode(" " + text, add_special_tokens=False)  # noqa: E731
+    n = len(ids(written[ecot.SUBTASK_REASONING])) + len(ids(written[ecot.SUBTASK])) + 3
+    assert calls[2] - calls[1] == n  # the SUBTASK REASONING tag, two steps, two tags
+
+
 def test_the_free_running_check_scores_side_flipped_traces_against_their_flipped_side(tmp_path):
     """`flip_sides`: only the steps that flip are scored (not the episode with two red
     cubes), each against its flipped trace: forced up to MOVE REASONING (the flipped side

@@ -68,7 +68,7 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                        max_new_tokens: int = 400, force_upto: str | None = None,
                        first_steps: int = 0, flip_sides: bool = False,
                        flip_full: bool = False, heads: bool = False,
-                       relation: bool = False) -> dict:
+                       relation: bool = False, stage: bool = False) -> dict:
     """{"abs_m", "gripper_acc", "subtask_acc", "box_px", "small_found", "large_found",
     "same_way", "side_acc", "no_action", "n"}: greedy generation of the whole trace and action on
     `max_steps` evenly spaced recorded steps. `small_found` / `large_found`: the share of the
@@ -98,7 +98,10 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     the heads. `relation` (with `heads`): the checkpoint's relation head opens MOVE REASONING
     with the side of the SUBTASK's object, as the reasoner does with it
     (agent/reasoner/models/relation.py): the model writes up to the MOVE REASONING tag, the
-    opening follows, the model writes the rest."""
+    opening follows, the model writes the rest. `stage` (with `heads`): the checkpoint's stage
+    head writes SUBTASK REASONING and SUBTASK (agent/reasoner/models/stage.py): the model writes
+    up to the SUBTASK REASONING tag, the head's two steps follow; SUBTASK's figure then scores
+    the head."""
     import torch
     from transformers import PreTrainedTokenizerFast
     from agent.reasoner import ecot
@@ -113,6 +116,14 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
         if relation_head is None:
             raise ValueError(f"relation: needs heads and a relation head in {ckpt_dir} (fit one "
                              "with `python -m agent.training.relation`)")
+    stage_head = None
+    if stage:
+        from agent.reasoner.models.stage import StageHead, stage_steps
+        from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
+        stage_head = StageHead.load(ckpt_dir) if heads else None
+        if stage_head is None:
+            raise ValueError(f"stage: needs heads and a stage head in {ckpt_dir} (fit one with "
+                             "`python -m agent.training.stage`)")
     if heads and (force_upto or flip_sides):
         raise ValueError("heads: the heads write the boxes; it does not take force_upto or "
                          "flip_sides")
@@ -175,12 +186,28 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
                 if forced[-1:] == [enc.tag_id[ecot.VISIBLE]]:
                     forced += heads_ids(lay, enc)
                 prompt += forced
+                ids = lambda text: tok.encode(" " + text, add_special_tokens=False)  # noqa: E731
+                if stage_head is not None:  # up to SUBTASK REASONING, then the head's two steps
+                    more = generate(prompt, [enc.tag_id[ecot.SUBTASK_REASONING], tok.eos_token_id])
+                    if more[-1:] == [enc.tag_id[ecot.SUBTASK_REASONING]]:
+                        plan = ecot.parse_trace(tok.decode(forced + more)).get(ecot.PLAN)
+                        written = stage_steps(stage_head, lay, plan or "",
+                                              s.state[list(OBSERVATION_STATE_DIMS)])
+                        if written:
+                            after = enc.order[enc.order.index(ecot.SUBTASK) + 1]
+                            more += ids(written[ecot.SUBTASK_REASONING]) + [
+                                enc.tag_id[ecot.SUBTASK]] + ids(written[ecot.SUBTASK]) + [
+                                enc.tag_id[after]]
+                    forced += more
+                    prompt += more
                 if relation_head is not None:  # up to MOVE REASONING, then the head's opening
-                    more = generate(prompt, [enc.tag_id[ecot.MOVE_REASONING], tok.eos_token_id])
-                    if more[-1:] == [enc.tag_id[ecot.MOVE_REASONING]]:
+                    at = prompt[-1:] == [enc.tag_id[ecot.MOVE_REASONING]]  # the stage head's end
+                    more = [] if at else generate(
+                        prompt, [enc.tag_id[ecot.MOVE_REASONING], tok.eos_token_id])
+                    if (prompt + more)[-1:] == [enc.tag_id[ecot.MOVE_REASONING]]:
                         sub = ecot.parse_trace(tok.decode(forced + more)).get(ecot.SUBTASK)
                         text = relation_opening(relation_head, lay, sub or "", s.state[:3])
-                        more += tok.encode(" " + text, add_special_tokens=False) if text else []
+                        more += ids(text) if text else []
                     forced += more
                     prompt += more
             out = generate(prompt, tok.eos_token_id)
@@ -350,6 +377,9 @@ def main(argv=None) -> int:
                    help="with --free --heads: the checkpoint's relation head opens MOVE "
                         "REASONING (the subtask's object's side of the gripper), as the reasoner "
                         "does with it")
+    p.add_argument("--stage", action="store_true",
+                   help="with --free --heads: the checkpoint's stage head writes SUBTASK "
+                        "REASONING and SUBTASK, as the reasoner does with it")
     args = p.parse_args(argv)
     if args.first_steps < 0:
         p.error(f"--first-steps {args.first_steps}: must be >= 0 (0: every step)")
@@ -361,6 +391,8 @@ def main(argv=None) -> int:
         p.error("--flip-full is a kind of --flip-sides: add --flip-sides")
     if args.relation and not (args.free and args.heads):
         p.error("--relation opens the free-running check's MOVE REASONING: add --free --heads")
+    if args.stage and not (args.free and args.heads):
+        p.error("--stage writes the free-running check's SUBTASK: add --free --heads")
     if args.free:
         try:
             print(json.dumps(free_running_error(args.checkpoint, args.data, idx,
@@ -369,7 +401,8 @@ def main(argv=None) -> int:
                                                 flip_sides=args.flip_sides,
                                                 flip_full=args.flip_full,
                                                 heads=args.heads,
-                                                relation=args.relation)))
+                                                relation=args.relation,
+                                                stage=args.stage)))
         except ValueError as e:
             p.error(str(e))
     elif args.heads:
