@@ -1,31 +1,35 @@
 #!/usr/bin/env bash
 # The twin policy's research pipeline, end to end and resumable (docs/training.md, sessions
-# 21-28): the expert's recordings, the conv tower with its layout heads, the decoder on the
-# frozen tower, the relation head, the free-running check and the closed loop.
+# 21-29): the expert's recordings, the conv tower with its layout heads, the decoder on the
+# frozen tower, the relation and stage heads, the free-running check and the closed loop.
 #
-#   tools/twin-pipeline.sh DATA_DIR [STAGE...]      # stages: record tower decoder relation check loop
+#   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #
 # The recordings and training runs skip what is already done (a recording moves into place only
 # when complete, a training run resumes from its state.pt), so after a crash or a restart with the
-# disk kept the same command carries on; the relation fit and the checks (seconds) are redone. A finished training run is marked done (DATA_DIR/RUN/done): delete its
-# directory to train it again with other steps. Figures land in DATA_DIR/*.json, *.txt and
-# DATA_DIR/pipeline.log.
-# Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2).
+# disk kept the same command carries on; the head fits (seconds) and the checks are redone. A
+# finished training run is marked done (DATA_DIR/RUN/done): delete its directory to train it
+# again with other steps. The closed loop runs the checkpoint with whatever heads were fitted
+# into it (session 28's loop: stages up to `relation`) into DATA_DIR/$LOOP_OUT. Figures land
+# in DATA_DIR/*.json, *.txt and DATA_DIR/pipeline.log.
+# Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2),
+# LOOP_OUT (dec-cl).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-D=${1:?usage: tools/twin-pipeline.sh DATA_DIR [record|tower|decoder|relation|check|loop ...]}
+D=${1:?usage: tools/twin-pipeline.sh DATA_DIR [record|tower|decoder|relation|stage|check|loop ...]}
 shift
-STAGES=${*:-record tower decoder relation check loop}
+STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
-  case $stage in record|tower|decoder|relation|check|loop) ;;
-    *) echo "unknown stage '$stage' (record tower decoder relation check loop)" >&2; exit 2 ;;
+  case $stage in record|tower|decoder|relation|stage|check|loop) ;;
+    *) echo "unknown stage '$stage' (record tower decoder relation stage check loop)" >&2; exit 2 ;;
   esac
 done
 TOWER_STEPS=${TOWER_STEPS:-2400}
 DECODER_STEPS=${DECODER_STEPS:-1200}
 WORKERS=${WORKERS:-2}
 LOOP_EPISODES=${LOOP_EPISODES:-2}
+LOOP_OUT=${LOOP_OUT:-dec-cl}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$D"
 LOG="$D/pipeline.log"
@@ -87,24 +91,34 @@ for stage in $STAGES; do
       python -m agent.training.relation --data "$TRAIN" --checkpoint "$CKPT" --test "$TESTS" \
         --no-progress >>"$LOG" 2>&1
       ;;
-    check)  # the layout heads alone, then free-running with the relation head (descentw-test)
+    stage)
+      say "stage head into $CKPT"
+      python -m agent.training.stage --data "$TRAIN" --checkpoint "$CKPT" --test "$TESTS" \
+        --no-progress >"$D/stage-fit.json" 2>>"$LOG"
+      ;;
+    check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
       python -m agent.training.metrics --checkpoint "$CKPT" --data "$D/descentw-test" \
         --episodes 0:12 --max-steps 96 --heads >"$D/check-heads.json" 2>>"$LOG"
       python -m agent.training.metrics --checkpoint "$CKPT" --data "$D/descentw-test" \
         --episodes 0:12 --max-steps 96 --free --heads --relation >"$D/check-free.json" 2>>"$LOG"
+      if grep -q '"stage"' "$CKPT/config.json"; then
+        python -m agent.training.metrics --checkpoint "$CKPT" --data "$D/descentw-test" \
+          --episodes 0:12 --max-steps 96 --free --heads --relation --stage \
+          >"$D/check-free-stage.json" 2>>"$LOG"
+      fi
       ;;
     loop)  # closed loop under ecot on session 17's held-out layouts, scored against the expert
-      if [ ! -d "$D/dec-cl" ]; then
-        rm -rf "$D/dec-cl.partial"
+      if [ ! -d "$D/$LOOP_OUT" ]; then
+        rm -rf "$D/$LOOP_OUT.partial"
         say "closed loop: $LOOP_EPISODES episodes a suite"
         python -m sim_twin.record --suite all --episodes "$LOOP_EPISODES" --seed 30000 \
-          --out "$D/dec-cl.partial" --policy "$CKPT" --policy-mode ecot --expert-prob 0 \
+          --out "$D/$LOOP_OUT.partial" --policy "$CKPT" --policy-mode ecot --expert-prob 0 \
           --workers "$WORKERS" --no-turn --no-progress >>"$LOG" 2>&1
-        mv "$D/dec-cl.partial" "$D/dec-cl"
+        mv "$D/$LOOP_OUT.partial" "$D/$LOOP_OUT"
       fi
-      python -m sim_twin.agreement "$D/dec-cl" >"$D/dec-cl-agreement.txt" 2>>"$LOG"
-      say "closed loop scored: $D/dec-cl-agreement.txt"
+      python -m sim_twin.agreement "$D/$LOOP_OUT" >"$D/$LOOP_OUT-agreement.txt" 2>>"$LOG"
+      say "closed loop scored: $D/$LOOP_OUT-agreement.txt"
       ;;
   esac
 done
