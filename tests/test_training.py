@@ -755,34 +755,25 @@ def test_the_free_running_check_lets_the_layout_heads_write_the_boxes(tmp_path, 
         free_running_error(ckpt, str(root), [0], heads=True, force_upto=ecot.SUBTASK)
 
 
-def test_the_free_running_check_opens_move_reasoning_with_the_relation_head(tmp_path,
-                                                                             monkeypatch):
-    """`relation` (with `heads`): the model writes up to the MOVE REASONING tag, the relation
-    head's opening for the SUBTASK it wrote follows, then the model writes the rest. The model
-    is made to write the SUBTASK at once (it is barely trained); the heads are a stand-in that
-    reads the demonstration's layout; the relation head is a real one (untrained)."""
+def _scripted_heads_check(tmp_path, monkeypatch):
+    """A 1-step checkpoint in the gripper-first order, the layout heads a stand-in that reads
+    the demonstration's layout, and its model's generation scripted: `script(eos)` (the stop
+    ids of a call) gives the ids to return, or None to generate. Returns (checkpoint, data,
+    tokenizer, layout, script holder, the calls' prompt lengths)."""
     import torch
 
     from agent.reasoner.models import heads as H
-    from agent.reasoner.models.relation import RelationHead, relation_opening
     from agent.reasoner.models.twin import TwinPolicy
     from agent.training.cli import run
-    from agent.training.metrics import free_running_error
     from transformers import PreTrainedTokenizerFast
     root = _trace_data(tmp_path / "d", [_FLIP_TRACE])
     assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", box_weight=0.5,
                      point_weight=1.0)) == 0
     ckpt = str(tmp_path / "m" / "export")
-    with pytest.raises(ValueError, match="relation head"):
-        free_running_error(ckpt, str(root), [0], heads=True, relation=True)
-    RelationHead().save(ckpt, {"data": "none"})
     truth = H.Layout(tuple(ecot.parse_boxes(ecot.parse_trace(_FLIP_TRACE).get(ecot.VISIBLE))),
                      (120, 90))
     monkeypatch.setattr(H.OrderedHeads, "read", lambda self, tokens: truth)
-    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
-    mr, sub = (tok.convert_tokens_to_ids(t) for t in (ecot.MOVE_REASONING, ecot.SUBTASK))
-    subtask = [sub] + tok.encode(" Move to the red cube.", add_special_tokens=False) + [mr]
-    load, calls = TwinPolicy.load, []
+    load, calls, script = TwinPolicy.load, [], {}
 
     def scripted(*a, **kw):
         model = load(*a, **kw)
@@ -790,15 +781,32 @@ def test_the_free_running_check_opens_move_reasoning_with_the_relation_head(tmp_
 
         def gen(**g):
             calls.append(g["inputs_embeds"].shape[1])
-            eos = g["eos_token_id"]
-            if isinstance(eos, list) and eos[0] == mr:  # the second stage: up to MOVE REASONING
-                return torch.tensor([subtask])
-            if isinstance(eos, list):  # the first: up to VISIBLE OBJECTS
-                return torch.tensor([[eos[0]]])
-            return generate(**g)
+            ids = script["fn"](g["eos_token_id"])
+            return generate(**g) if ids is None else torch.tensor([ids])
         model.llm.generate = gen
         return model
     monkeypatch.setattr(TwinPolicy, "load", scripted)
+    return ckpt, root, PreTrainedTokenizerFast.from_pretrained(ckpt), truth, script, calls
+
+
+def test_the_free_running_check_opens_move_reasoning_with_the_relation_head(tmp_path,
+                                                                             monkeypatch):
+    """`relation` (with `heads`): the model writes up to the MOVE REASONING tag, the relation
+    head's opening for the SUBTASK it wrote follows, then the model writes the rest. The model
+    is made to write the SUBTASK at once (it is barely trained); the relation head is a real
+    one (untrained)."""
+    from agent.reasoner.models.relation import RelationHead, relation_opening
+    from agent.training.metrics import free_running_error
+    ckpt, root, tok, truth, script, calls = _scripted_heads_check(tmp_path, monkeypatch)
+    with pytest.raises(ValueError, match="relation head"):
+        free_running_error(ckpt, str(root), [0], heads=True, relation=True)
+    RelationHead().save(ckpt, {"data": "none"})
+    mr, sub = (tok.convert_tokens_to_ids(t) for t in (ecot.MOVE_REASONING, ecot.SUBTASK))
+    subtask = [sub] + tok.encode(" Move to the red cube.", add_special_tokens=False) + [mr]
+    # The second call (up to MOVE REASONING): the SUBTASK; the first (up to VISIBLE OBJECTS):
+    # at once; the last generates.
+    script["fn"] = lambda eos: (subtask if eos[0] == mr else [eos[0]]) \
+        if isinstance(eos, list) else None
     got = free_running_error(ckpt, str(root), [0], max_steps=1, max_new_tokens=4, heads=True,
                              relation=True)
     assert got["subtask_acc"] == 1.0
@@ -813,48 +821,21 @@ def test_the_free_running_check_lets_the_stage_head_write_the_subtask(tmp_path, 
     """`stage` (with `heads`): the model writes up to the SUBTASK REASONING tag, the stage
     head's two steps for the PLAN it wrote follow (with the next tag), then the model writes the
     rest, and SUBTASK is scored on the head's. The model is made to write the PLAN at once; the
-    heads are a stand-in that reads the demonstration's layout; the stage head is real
-    (untrained)."""
-    import torch
-
-    from agent.reasoner.models import heads as H
+    stage head is real (untrained)."""
     from agent.reasoner.models.stage import StageHead, stage_steps
-    from agent.reasoner.models.twin import TwinPolicy
-    from agent.training.cli import run
     from agent.training.metrics import free_running_error
-    from transformers import PreTrainedTokenizerFast
-    root = _trace_data(tmp_path / "d", [_FLIP_TRACE])
-    assert run(_args(root, tmp_path / "m", steps=1, order="gripper-first", box_weight=0.5,
-                     point_weight=1.0)) == 0
-    ckpt = str(tmp_path / "m" / "export")
+    ckpt, root, tok, truth, script, calls = _scripted_heads_check(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="stage head"):
         free_running_error(ckpt, str(root), [0], heads=True, stage=True)
     StageHead().save(ckpt, {"data": "none"})
-    truth = H.Layout(tuple(ecot.parse_boxes(ecot.parse_trace(_FLIP_TRACE).get(ecot.VISIBLE))),
-                     (120, 90))
-    monkeypatch.setattr(H.OrderedHeads, "read", lambda self, tokens: truth)
-    tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
     tag = {t: tok.convert_tokens_to_ids(t) for t in ecot.TAGS}
     plan = "1. Move to the red cube. 2. Grasp the red cube. 3. Move the red cube to the bowl. " \
            "4. Release the red cube in the bowl."
     first = [tag[ecot.PLAN]] + tok.encode(" " + plan, add_special_tokens=False) + [tag[ecot.VISIBLE]]
-    load, calls = TwinPolicy.load, []
-
-    def scripted(*a, **kw):
-        model = load(*a, **kw)
-        generate = model.llm.generate
-
-        def gen(**g):
-            calls.append(g["inputs_embeds"].shape[1])
-            eos = g["eos_token_id"]
-            if isinstance(eos, list) and eos[0] == tag[ecot.SUBTASK_REASONING]:
-                return torch.tensor([[eos[0]]])  # the second: at once to SUBTASK REASONING
-            if isinstance(eos, list):  # the first: the PLAN, up to VISIBLE OBJECTS
-                return torch.tensor([first])
-            return generate(**g)
-        model.llm.generate = gen
-        return model
-    monkeypatch.setattr(TwinPolicy, "load", scripted)
+    # The first call: the PLAN, up to VISIBLE OBJECTS; the second: at once to SUBTASK
+    # REASONING; the last generates.
+    script["fn"] = lambda eos: ([eos[0]] if eos[0] == tag[ecot.SUBTASK_REASONING] else first) \
+        if isinstance(eos, list) else None
     got = free_running_error(ckpt, str(root), [0], max_steps=1, max_new_tokens=4, heads=True,
                              stage=True)
     written = stage_steps(StageHead.load(ckpt), truth, plan, np.zeros(4))

@@ -27,20 +27,17 @@ TCP's position to GRIPPER POSITION's first point (`fit_image_axes`), through whi
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from .. import ecot
-from .parts import load_part, save_part
+from .fitted import FittedHead
 
 RELATION_FILE = "relation.safetensors"
 LABEL_PX = 256
 FEATURES = ("box_cx", "box_cy", "box_w", "box_h", "grip_x", "grip_y", "dx", "dy",
             "tcp_x_m", "tcp_y_m", "tcp_z_m", "carry")
-HIDDEN = 128
 
 _MOVE_TO = re.compile(r"^Move to the (.+?)\.?$")
 # MOVE REASONING when it is a relation (sim_twin/annotate.py): "The X is <phrase> the gripper,
@@ -156,54 +153,21 @@ def features(box, gripper_px, tcp_xyz_m, carry) -> np.ndarray:
     return np.stack(cols, -1).astype(np.float32)
 
 
-class RelationHead(nn.Module):
-    """An MLP from `features` (standardised with its training data's mean and spread) to, per
-    axis of `ecot.RELATION_PAIRS`, the negative side, neither, or the positive side.
-    `image_from_tcp`: the camera's fit from the same labels (`fit_image_axes`), by which a
-    twin-spatial phrase picks its box (`pick_box`); None where it has none."""
-
-    def __init__(self, mean=None, std=None, image_from_tcp=None):
-        super().__init__()
-        self.image_from_tcp = None if image_from_tcp is None else np.asarray(image_from_tcp, float)
-        n = len(FEATURES)
-        self.net = nn.Sequential(nn.Linear(n, HIDDEN), nn.GELU(), nn.Linear(HIDDEN, HIDDEN),
-                                 nn.GELU(), nn.Linear(HIDDEN, 3 * len(ecot.RELATION_PAIRS)))
-        self.register_buffer("mean", torch.zeros(n) if mean is None else torch.as_tensor(mean))
-        self.register_buffer("std", torch.ones(n) if std is None else torch.as_tensor(std))
+class RelationHead(FittedHead):
+    """An MLP from `features` to, per axis of `ecot.RELATION_PAIRS`, the negative side,
+    neither, or the positive side (models/fitted.py)."""
+    FILE, KEY, FEATURES = RELATION_FILE, "relation", FEATURES
+    OUTPUTS, FIT = 3 * len(ecot.RELATION_PAIRS), "python -m agent.training.relation"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, len(FEATURES)] -> logits [B, axes, 3] (class 0: negative, 1: neither, 2: positive)."""
-        return self.net((x - self.mean) / self.std).view(len(x), len(ecot.RELATION_PAIRS), 3)
+        return self.scores(x).view(len(x), len(ecot.RELATION_PAIRS), 3)
 
     @torch.no_grad()
     def sides(self, x: np.ndarray) -> tuple[int, ...]:
         """One step's features -> its side per axis (-1, 0, +1), for `ecot.relation_phrase`."""
         logits = self(torch.as_tensor(x, dtype=torch.float32)[None])[0]
         return tuple(int(c) - 1 for c in logits.argmax(-1))
-
-    def save(self, ckpt_dir: str | Path, trained: dict) -> None:
-        """Writes `relation.safetensors` and config.json's "relation" entry (`trained`: what
-        it was fitted on and how well it did, for the model card)."""
-        axes = None if self.image_from_tcp is None else np.round(self.image_from_tcp, 4).tolist()
-        save_part(ckpt_dir, RELATION_FILE, self, "relation",
-                  {"features": list(FEATURES), "hidden": HIDDEN, "image_from_tcp": axes,
-                   **trained})
-
-    @classmethod
-    def load(cls, ckpt_dir: str | Path) -> "RelationHead | None":
-        """The checkpoint's relation head, or None where it has none."""
-        part = load_part(ckpt_dir, RELATION_FILE, "relation")
-        if part is None:
-            return None
-        meta, state = part
-        if list(meta.get("features", ())) != list(FEATURES) or meta.get("hidden") != HIDDEN:
-            raise ValueError(f"{ckpt_dir}: its relation head takes {meta.get('features')} "
-                             f"(hidden {meta.get('hidden')}), this reasoner {list(FEATURES)} "
-                             f"(hidden {HIDDEN}); refit it with `python -m "
-                             "agent.training.relation`")
-        head = cls(image_from_tcp=meta.get("image_from_tcp"))
-        head.load_state_dict(state)
-        return head.eval()
 
 
 def relation_opening(head: RelationHead, layout, subtask: str, proprio) -> str:

@@ -22,15 +22,13 @@ seen flag 0. The head scores every (stage, step) slot; slots the plan does not h
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from .. import ecot
 from ..plan import GOALS, MAX_STAGES, MAX_STEPS, parse_plan, subtask_reason
-from .parts import load_part, save_part
+from .fitted import FittedHead
 from .relation import pick_box
 
 STAGE_FILE = "stage.safetensors"
@@ -41,7 +39,6 @@ BLOCK = ("exists", *(f"goal_{g}" for g in GOALS), "obj_seen", "obj_cx", "obj_cy"
 FEATURES = (*(f"s{s}_{name}" for s in range(MAX_STAGES) for name in BLOCK),
             "grip_x", "grip_y", "tcp_x_m", "tcp_y_m", "tcp_z_m", "gripper_open")
 SLOTS = MAX_STAGES * MAX_STEPS
-HIDDEN = 128
 
 
 @dataclass
@@ -118,53 +115,21 @@ def slot_mask(exists: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return np.arange(MAX_STEPS) < steps[..., None]  # [..., S, MAX_STEPS]
 
 
-class StageHead(nn.Module):
-    """An MLP from `features` (standardised with its training data's mean and spread) to a
-    score for each (stage, step) slot of the plan, stage-major. `image_from_tcp`: the camera's
-    fit (`relation.fit_image_axes`) by which a twin-spatial phrase picks its box."""
-
-    def __init__(self, mean=None, std=None, image_from_tcp=None):
-        super().__init__()
-        self.image_from_tcp = None if image_from_tcp is None else np.asarray(image_from_tcp, float)
-        n = len(FEATURES)
-        self.net = nn.Sequential(nn.Linear(n, HIDDEN), nn.GELU(), nn.Linear(HIDDEN, HIDDEN),
-                                 nn.GELU(), nn.Linear(HIDDEN, SLOTS))
-        self.register_buffer("mean", torch.zeros(n) if mean is None else torch.as_tensor(mean))
-        self.register_buffer("std", torch.ones(n) if std is None else torch.as_tensor(std))
+class StageHead(FittedHead):
+    """An MLP from `features` to a score for each (stage, step) slot of the plan, stage-major
+    (models/fitted.py)."""
+    FILE, KEY, FEATURES = STAGE_FILE, "stage", FEATURES
+    OUTPUTS, FIT = SLOTS, "python -m agent.training.stage"
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """[B, len(FEATURES)], mask [B, SLOTS] -> logits [B, SLOTS], -inf off the plan."""
-        logits = self.net((x - self.mean) / self.std)
-        return logits.masked_fill(~mask, float("-inf"))
+        return self.scores(x).masked_fill(~mask, float("-inf"))
 
     @torch.no_grad()
     def slot(self, x: StageInput) -> int:
         """One step's (stage, step) slot, stage * MAX_STEPS + step."""
         mask = torch.as_tensor(slot_mask(x.exists, x.goal).reshape(-1))[None]
         return int(self(torch.as_tensor(features(x))[None], mask)[0].argmax())
-
-    def save(self, ckpt_dir: str | Path, trained: dict) -> None:
-        """Writes `stage.safetensors` and config.json's "stage" entry (`trained`: what it was
-        fitted on and how well it did, for the model card)."""
-        axes = None if self.image_from_tcp is None else np.round(self.image_from_tcp, 4).tolist()
-        save_part(ckpt_dir, STAGE_FILE, self, "stage",
-                  {"features": list(FEATURES), "hidden": HIDDEN, "image_from_tcp": axes,
-                   **trained})
-
-    @classmethod
-    def load(cls, ckpt_dir: str | Path) -> "StageHead | None":
-        """The checkpoint's stage head, or None where it has none."""
-        part = load_part(ckpt_dir, STAGE_FILE, "stage")
-        if part is None:
-            return None
-        meta, state = part
-        if list(meta.get("features", ())) != list(FEATURES) or meta.get("hidden") != HIDDEN:
-            raise ValueError(f"{ckpt_dir}: its stage head takes {meta.get('features')} (hidden "
-                             f"{meta.get('hidden')}), this reasoner {list(FEATURES)} (hidden "
-                             f"{HIDDEN}); refit it with `python -m agent.training.stage`")
-        head = cls(image_from_tcp=meta.get("image_from_tcp"))
-        head.load_state_dict(state)
-        return head.eval()
 
 
 def stage_steps(head: StageHead, layout, plan_text: str, proprio) -> dict[str, str]:
