@@ -143,6 +143,10 @@ def test_a_fit_on_a_recording_beats_the_commonest_step_and_loads_with_the_policy
     got = scores(head, ex)
     commonest = np.bincount(ex["slot"]).max() / n
     assert got["accuracy"] > commonest + 0.1, got
+    # With every box left unseen in training the head has only the arm's state to go on.
+    blind = fit(ex, steps=600, batch=128, lr=3e-3, noise_px=0.0, seed=0, progress=False,
+                drop=0.999)
+    assert scores(blind, ex)["accuracy"] < got["accuracy"]
 
     args = Namespace(data=str(demos), checkpoint="", steps=50, batch_size=64, lr=3e-3,
                      noise_px=2.0, val_episodes=0, seed=0, no_progress=True, test="")
@@ -154,10 +158,12 @@ def test_a_fit_on_a_recording_beats_the_commonest_step_and_loads_with_the_policy
                 cfg["image_size_px"] // cfg["patch_px"]).save(ckpt)
     args.val_episodes = 1
     assert run(args) == 2  # one episode: none left to train on
-    args.val_episodes, args.test = 0, str(demos)
+    args.val_episodes, args.test, args.drop = 0, str(demos), 1.0
+    assert run(args) == 2  # every object dropped: refused
+    args.drop = 0.1
     assert run(args) == 0
     meta = json.loads((ckpt / "config.json").read_text())["stage"]
-    assert meta["features"] == list(FEATURES) and meta["examples"] == n
+    assert meta["features"] == list(FEATURES) and meta["examples"] == n and meta["drop"] == 0.1
     assert meta["test"][str(demos)]["examples"] == n and "step_0" in meta["test"][str(demos)]
     p = load_policy(ckpt)
     assert isinstance(p.stage, StageHead) and p.stage.image_from_tcp.shape == (2, 4)

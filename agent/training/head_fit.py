@@ -119,12 +119,13 @@ def fit_arguments_error(args) -> str | None:
     return None
 
 
-def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: str) -> int:
+def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: str,
+            extra: dict | None = None) -> int:
     """A head fit's command: checks, the examples of the training and held-out episodes
     (`examples(files, image_from_tcp) -> dict of arrays`, `count_key` one of them), `fit(train,
     steps, batch, lr, noise_px, seed, progress, image_from_tcp) -> head`, its `scores(head,
     examples)` on the held-out and the `--test` episodes, written with the head into the
-    checkpoint and printed as JSON."""
+    checkpoint and printed as JSON (with `extra`, the fit's own settings)."""
     ckpt = Path(args.checkpoint)
     error = checkpoint_error(ckpt, name) or fit_arguments_error(args)
     splits = split_episodes(args.data, args.val_episodes) if error is None else error
@@ -141,7 +142,7 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
                not args.no_progress, axes)
     val = concat(val_parts) if val_parts else None
     result = {"data": args.data, "examples": int(len(train[count_key])), "steps": args.steps,
-              "noise_px": args.noise_px, "seed": args.seed,
+              "noise_px": args.noise_px, "seed": args.seed, **(extra or {}),
               "val_examples": int(len(val[count_key])) if val is not None else 0,
               "val": scores(head, val) if val is not None and len(val[count_key]) else None}
     for d in (p.strip() for p in getattr(args, "test", "").split(",") if p.strip()):

@@ -7,7 +7,8 @@ example: the features of each stage's object and place boxes (VISIBLE OBJECTS), 
 POSITION's first point and the arm's state (`observation.state`: TCP x, y, z and the hand's
 opening) against the (stage, step) slot of SUBTASK in the plan. As for the relation head
 (agent/training/relation.py), a twin-spatial phrase picks its box through the camera's fit,
-the boxes and the point are jittered by `--noise-px`, the last `--val-episodes` of each
+the boxes and the point are jittered by `--noise-px` (and each object and place left unseen
+with probability `--drop`, as the layout heads miss some), the last `--val-episodes` of each
 directory are held out and scored, and the head and its scores are written into CKPT
 (`stage.safetensors`, config.json's "stage"), where the reasoner finds them.
 """
@@ -15,6 +16,8 @@ directory are held out and scored, and the head and its scores are written into 
 from __future__ import annotations
 
 import argparse
+import sys
+from functools import partial
 
 import numpy as np
 
@@ -78,14 +81,15 @@ def scores(head: StageHead, ex: dict) -> dict:
 
 
 def fit(train: dict, steps: int, batch: int, lr: float, noise_px: float, seed: int,
-        progress: bool = True, image_from_tcp=None) -> StageHead:
+        progress: bool = True, image_from_tcp=None, drop: float = 0.0) -> StageHead:
     import torch
     x0 = features(_input(train))
     head = StageHead(x0.mean(0), x0.std(0) + 1e-6, image_from_tcp)
 
     def batch_loss(idx, rng):
         part = _input(train).take(idx)
-        logits = _logits(head, part.jittered(rng, noise_px) if noise_px > 0 else part)
+        part = part.jittered(rng, noise_px) if noise_px > 0 else part
+        logits = _logits(head, part.dropped(rng, drop) if drop > 0 else part)
         return torch.nn.functional.cross_entropy(logits, torch.as_tensor(train["slot"][idx]))
 
     return train_head(head, len(train["slot"]), batch_loss, steps, batch, lr, seed, progress,
@@ -94,11 +98,18 @@ def fit(train: dict, steps: int, batch: int, lr: float, noise_px: float, seed: i
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_fit_arguments(p)
+    p.add_argument("--drop", type=float, default=0.1,
+                   help="in training, the probability that each object and place is left unseen "
+                        "(its box zeroed), as the layout heads miss some on new layouts")
 
 
 def run(args) -> int:
-    return run_fit(args, "stage head", examples, "slot", fit, scores,
-                   "no step's SUBTASK is a step of a twin PLAN")
+    drop = getattr(args, "drop", 0.1)
+    if not 0 <= drop < 1:
+        print(f"error: --drop {drop}: a probability in [0, 1)", file=sys.stderr)
+        return 2
+    return run_fit(args, "stage head", examples, "slot", partial(fit, drop=drop), scores,
+                   "no step's SUBTASK is a step of a twin PLAN", {"drop": drop})
 
 
 def main(argv=None) -> int:

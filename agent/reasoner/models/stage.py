@@ -62,6 +62,13 @@ class StageInput:
         return StageInput(self.exists, self.goal, j(self.obj_box), self.obj_seen,
                           j(self.place_box), self.place_seen, j(self.grip), self.state)
 
+    def dropped(self, rng, p: float) -> "StageInput":
+        """Each object and place unseen with probability `p` (the heads miss a fifth of the
+        small objects on new layouts)."""
+        keep = lambda a: (a * (rng.random(a.shape) >= p)).astype(np.float32)  # noqa: E731
+        return StageInput(self.exists, self.goal, self.obj_box, keep(self.obj_seen),
+                          self.place_box, keep(self.place_seen), self.grip, self.state)
+
     def take(self, idx) -> "StageInput":
         return StageInput(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
