@@ -154,4 +154,3 @@ def stage_steps(head: StageHead, layout, plan_text: str, proprio) -> dict[str, s
     st = stages[s]
     return {ecot.SUBTASK_REASONING: subtask_reason(st.goal, st.obj, st.place, k, s),
             ecot.SUBTASK: st.steps[k] + "."}
-
