@@ -220,8 +220,10 @@ def test_without_a_relation_head_move_reasoning_has_no_opening(policy):
 def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monkeypatch):
     """With a stage head (models/stage.py) SUBTASK REASONING and SUBTASK are written steps of
     every frame once the trace (or the cached one) holds a PLAN: no request for them, every
-    prompt holds the head's text, and the relation head reads the head's SUBTASK. The head's
-    reading is a stand-in here: the seam is under test."""
+    prompt holds the head's text, and the relation head reads the SUBTASK its request's prompt
+    holds (this frame's, also where the request is built on the cached trace). The heads'
+    readings are stand-ins here (a new SUBTASK each frame; the relation's opening repeats the
+    SUBTASK it was given): the seam is under test."""
     from dataclasses import replace
 
     from agent.reasoner.models import relation, stage
@@ -230,19 +232,18 @@ def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monke
     def steps(head, layout, plan_text, proprio):
         plans.append(plan_text)
         return {ecot.SUBTASK_REASONING: "The gripper has reached the bowl.",
-                ecot.SUBTASK: "Grasp the bowl."}
+                ecot.SUBTASK: f"Grasp the bowl {len(plans)}."}
 
     def opening(head, layout, subtask, proprio):
-        subtasks.append(subtask)
-        return ""
+        subtasks.append(subtask.strip())
+        return f"The bowl is at the gripper, {subtask.strip()}"
 
     monkeypatch.setattr(stage, "stage_steps", steps)
     monkeypatch.setattr(relation, "relation_opening", opening)
     p = replace(policy, stage=stage.StageHead(), relate=relation.RelationHead())
     eng = make_engine("transformers", p)
     sched = make_scheduler(mode, eng, SHORT)
-    want = {ecot.SUBTASK_REASONING: p.content_ids("The gripper has reached the bowl."),
-            ecot.SUBTASK: p.content_ids("Grasp the bowl.")}
+    reason = p.content_ids("The gripper has reached the bowl.")
     fs = frames(3)
     try:
         with spied(eng) as calls:
@@ -250,20 +251,31 @@ def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monke
                   for t, f in enumerate(fs)]
             if hasattr(sched, "drain"):
                 sched.drain()
+        texts = {p.decode(p.content_ids(f"Grasp the bowl {n}.")).strip()
+                 for n in range(1, len(plans) + 1)}
         for d in ds:
             got = dict(d.steps)
-            assert {t: got[t] for t in want} == want
-        written = [s for d in ds for s in d.stats if s.tag in want]
+            assert got[ecot.SUBTASK_REASONING] == reason
+            assert p.decode(got[ecot.SUBTASK]).strip() in texts
+            if mode == "fast-exact":  # no requests: the step's opening is its own SUBTASK's
+                assert p.decode(got[ecot.MOVE_REASONING]).strip().startswith(
+                    "The bowl is at the gripper, " + p.decode(got[ecot.SUBTASK]).strip())
+        subtask_steps = (ecot.SUBTASK_REASONING, ecot.SUBTASK)
+        written = [s for d in ds for s in d.stats if s.tag in subtask_steps]
         assert written and all(s.extra.get("written_by") == "stage head" for s in written)
-        assert plans and all(isinstance(t, str) for t in plans)
-        assert not subtasks or set(subtasks) == {"Grasp the bowl."}
+        assert plans and subtasks and set(subtasks) <= texts
         asked = [r for c in calls for r in c]
-        assert not any(r.tag in want for r in asked)
-        sub = p.tag_ids[ecot.SUBTASK][0]
-        for r in asked:  # a prompt past SUBTASK holds the head's text after its tag
-            if sub in r.prompt_ids:
-                i = r.prompt_ids.index(sub) + 1
-                assert list(r.prompt_ids[i:i + len(want[ecot.SUBTASK])]) == want[ecot.SUBTASK]
+        assert not any(r.tag in subtask_steps for r in asked)
+        sub, mr = p.tag_ids[ecot.SUBTASK][0], p.tag_ids[ecot.MOVE_REASONING][0]
+        for r in asked:  # a prompt past SUBTASK holds a head's text after its tag
+            ids = list(r.prompt_ids)
+            if sub not in ids:
+                continue
+            said = p.decode(ids[ids.index(sub) + 1:ids.index(mr) if mr in ids else None]).strip()
+            assert said in texts
+            if r.tag == ecot.MOVE_REASONING:  # its opening: the relation of that SUBTASK
+                assert p.decode(ids[ids.index(mr) + 1:]).strip() == \
+                    "The bowl is at the gripper, " + said
     finally:
         sched.close()
         eng.close()

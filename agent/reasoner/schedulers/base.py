@@ -107,10 +107,11 @@ class Ctx:
     def opening_for(self, tag: str, steps: Steps) -> list[int]:
         """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or
         for MOVE REASONING with a relation head (models/relation.py) the relation of the
-        SUBTASK that `steps` hold. `content` prepends the same to what is generated."""
+        SUBTASK that the request's prompt holds (the stage head's for this frame, else the one
+        in `steps`). `content` prepends the same to what is generated."""
         ids = self.opening.get(tag, [])
         if tag == ecot.MOVE_REASONING and self.policy.relate is not None:
-            subtask = next((c for t, c in steps if t == ecot.SUBTASK), None)
+            subtask = next((c for t, c in self.with_written(steps) if t == ecot.SUBTASK), None)
             if subtask is not None:
                 ids = self.policy.relation_ids(self.layout, subtask, self.obs.proprio)
         self._openings[tag] = ids
