@@ -139,6 +139,8 @@ def test_a_fit_on_a_recording_beats_the_commonest_step_and_loads_with_the_policy
     n = len(ex["slot"])
     assert n > 50 and ex["obj_box"].shape == (n, 2, 4) and ex["state"].shape == (n, 4)
     assert set(np.unique(ex["slot"])) >= {0, 1, 4}
+    none = examples([])  # a directory without a twin plan: empty, but shaped to join the rest
+    assert all(none[k].shape == (0, *ex[k].shape[1:]) for k in ex)
     head = fit(ex, steps=600, batch=128, lr=3e-3, noise_px=0.0, seed=0, progress=False)
     got = scores(head, ex)
     commonest = np.bincount(ex["slot"]).max() / n

@@ -47,8 +47,10 @@ def examples(paths, image_from_tcp=None) -> dict[str, np.ndarray]:
         s, k = locate(stages, index)
         rows.append(x)
         slots.append(s * MAX_STEPS + k)
-    fields = StageInput.__dataclass_fields__
-    out = {f: np.stack([getattr(r, f) for r in rows]) if rows else np.zeros((0,)) for f in fields}
+    empty = stage_input((), (), (0, 0), (0.0,) * 4)  # each field's shape and type, for none
+    out = {f: np.stack([getattr(r, f) for r in rows]) if rows else
+           np.zeros((0, *getattr(empty, f).shape), getattr(empty, f).dtype)
+           for f in StageInput.__dataclass_fields__}
     out["slot"] = np.asarray(slots, np.int64)
     return out
 
