@@ -5,6 +5,7 @@ training loop."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -152,3 +153,11 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
     head.save(ckpt, result)
     print(json.dumps(result, indent=2))
     return 0
+
+
+def fit_main(prog: str, doc: str, add_arguments, run, argv=None) -> int:
+    """A head fit's `main`: its options (`add_arguments`) parsed and `run`."""
+    p = argparse.ArgumentParser(prog=prog, description=doc,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run(p.parse_args(argv))

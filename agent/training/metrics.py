@@ -108,22 +108,12 @@ def free_running_error(ckpt_dir: str, data_dir: str, indices: list[int], max_ste
     from agent.reasoner.actions import ActionTokenizer, load_stats
     from agent.reasoner.models.twin import TwinPolicy, preprocess
     from . import data as D
+    from agent.reasoner.models.relation import RelationHead, relation_opening
+    from agent.reasoner.models.stage import StageHead, stage_steps
+    from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
     layout_heads = checkpoint_heads(ckpt_dir) if heads else None
-    relation_head = None
-    if relation:
-        from agent.reasoner.models.relation import RelationHead, relation_opening
-        relation_head = RelationHead.load(ckpt_dir) if heads else None
-        if relation_head is None:
-            raise ValueError(f"relation: needs heads and a relation head in {ckpt_dir} (fit one "
-                             "with `python -m agent.training.relation`)")
-    stage_head = None
-    if stage:
-        from agent.reasoner.models.stage import StageHead, stage_steps
-        from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
-        stage_head = StageHead.load(ckpt_dir) if heads else None
-        if stage_head is None:
-            raise ValueError(f"stage: needs heads and a stage head in {ckpt_dir} (fit one with "
-                             "`python -m agent.training.stage`)")
+    relation_head = fitted_head(RelationHead, ckpt_dir, heads) if relation else None
+    stage_head = fitted_head(StageHead, ckpt_dir, heads) if stage else None
     if heads and (force_upto or flip_sides):
         raise ValueError("heads: the heads write the boxes; it does not take force_upto or "
                          "flip_sides")
@@ -290,6 +280,16 @@ def checkpoint_heads(ckpt_dir: str):
         raise ValueError(f"heads: {ckpt_dir} has no layout heads (a tower trained with "
                          "--box-weight and --point-weight exports them)")
     return heads
+
+
+def fitted_head(cls, ckpt_dir: str, heads: bool):
+    """The checkpoint's relation or stage head (models/fitted.py) for the free-running check;
+    a clear error where it has none or the layout heads are not used."""
+    head = cls.load(ckpt_dir) if heads else None
+    if head is None:
+        raise ValueError(f"{cls.KEY}: needs heads and a {cls.KEY} head in {ckpt_dir} (fit one "
+                         f"with `{cls.FIT}`)")
+    return head
 
 
 def checkpoint_encoder(tok, ckpt_dir: str):

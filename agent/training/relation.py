@@ -23,7 +23,7 @@ import numpy as np
 from agent.reasoner import ecot
 from agent.reasoner.models.relation import SAID, RelationHead, features, pick_box, target_of
 
-from .head_fit import add_fit_arguments, recorded_steps, run_fit, train_head
+from .head_fit import add_fit_arguments, fit_main, recorded_steps, run_fit, train_head
 
 
 def examples(paths, image_from_tcp=None) -> dict[str, np.ndarray]:
@@ -101,10 +101,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agent.training.relation", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    return run(p.parse_args(argv))
+    return fit_main("python -m agent.training.relation", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":

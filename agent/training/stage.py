@@ -26,7 +26,7 @@ from agent.reasoner.models.stage import StageHead, StageInput, features, slot_ma
 from agent.reasoner.plan import MAX_STEPS, flat_index, locate, parse_plan
 from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 
-from .head_fit import add_fit_arguments, recorded_steps, run_fit, train_head
+from .head_fit import add_fit_arguments, fit_main, recorded_steps, run_fit, train_head
 
 
 def examples(paths, image_from_tcp=None) -> dict[str, np.ndarray]:
@@ -115,10 +115,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agent.training.stage", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(p)
-    return run(p.parse_args(argv))
+    return fit_main("python -m agent.training.stage", __doc__, add_arguments, run, argv)
 
 
 if __name__ == "__main__":
