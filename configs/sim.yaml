@@ -14,7 +14,8 @@ camera:
   height: 480
   fps: 15
 twin:
-  task: pick_place_cube
+  # A twin-object task (`ecot-agent twin tasks` lists them all); the seed picks its layout.
+  task: twin-object/cube_bowl
   physics_hz: 1000
   state_hz: 100
   seed: 0
@@ -22,7 +23,12 @@ twin:
   # own default is 0.5 m/s^2); configure the real node the same (docs/runbook.md).
   budget_accel_mps2: 1.5
 policy:
-  kind: expert
+  # The shipped twin ECoT policy (agent/reasoner/checkpoints/twin-v2, its MODEL_CARD.md) in
+  # Fast ECoT's asynchronous mode; `--policy expert` runs the twin's scripted expert instead.
+  kind: reasoner
+  model: twin
+  mode: fast-async
+  engine: transformers
   rate_hz: 5.0
   action_ttl_s: 0.5
 executor:
@@ -33,3 +39,4 @@ logger:
 episodes:
   count: 1
   max_duration_s: 60.0
+  max_steps: 150   # the evaluation's budget for one stage (agent/evaluation/plan.py)

@@ -25,8 +25,11 @@ def free_port() -> int:
 
 
 def write_config(tmp_path: Path, **sections) -> Path:
-    """configs/sim.yaml with fresh ports, a robot name and a run dir of the test's own."""
+    """configs/sim.yaml with fresh ports, a robot name and a run dir of the test's own. Its
+    policy is the twin's expert unless a test names another: these tests are of the agent (the
+    processes, the bus, the safety ladder), and sim.yaml's own default is the twin policy."""
     cfg = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
+    cfg["policy"] = {"kind": "expert", "rate_hz": cfg["policy"].get("rate_hz", 5.0)}
     cfg["robot"] = f"t{os.getpid()}x{free_port()}"
     cfg["bus"]["anchor"] = f"tcp/127.0.0.1:{free_port()}"
     cfg["arm"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"

@@ -135,8 +135,22 @@ def test_model_files_and_unnorm_key(tmp_path):
     assert not r.ok and "set policy.unnorm_key" in r.detail
     r = model_files_check(replace(real, policy=replace(real.policy, model=str(tmp_path / "no"))))
     assert not r.ok and "no such directory" in r.detail
-    expert = model_check(config(tmp_path))
+    expert = model_check(config(tmp_path, policy={"kind": "expert"}))
     assert expert.skipped and expert.detail == "expert policy"
+
+
+def test_model_names_twin_and_tiny(tmp_path, monkeypatch):
+    """`twin` is checked where it points (the shipped twin-v2, or $ECOT_TWIN_CHECKPOINT);
+    `tiny` is made on first use, so there is nothing to check."""
+    sim = config(tmp_path)
+    assert sim.policy.kind == "reasoner" and sim.policy.model == "twin"  # sim.yaml's default
+    r = model_files_check(sim)
+    assert r.ok and r.detail.startswith("twin-v2 (ecot-twin"), r.detail
+    monkeypatch.setenv("ECOT_TWIN_CHECKPOINT", str(tmp_path / "elsewhere"))
+    r = model_files_check(sim)
+    assert not r.ok and "no such directory" in r.detail
+    tiny = model_files_check(replace(sim, policy=replace(sim.policy, model="tiny")))
+    assert tiny.skipped and "made locally on first use" in tiny.detail
 
 
 def test_gpu_check(tmp_path):

@@ -17,7 +17,7 @@ from agent.reasoner.models.load import load_policy  # noqa: E402
 
 # The shipped checkpoint: trained, so its greedy choices are decisive (a random model's near-ties
 # would make "the same tokens" a test of float rounding rather than of the cache).
-SHIPPED = Path(__file__).resolve().parents[1] / "agent/reasoner/checkpoints/twin-v1"
+SHIPPED = Path(__file__).resolve().parents[1] / "agent/reasoner/checkpoints/twin-v2"
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,9 @@ def engine(policy):
 
 def _prompts(policy, n):
     rng = np.random.default_rng(0)
-    img = policy.encode_image(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8))
+    # twin-v2 takes the arm's state with each image: its training data's mean, a neutral one
+    img = policy.encode_image(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+                              policy.proprio_mean or None)
     base = policy.prefix_ids("put the red cube in the bowl", img)
     tag = list(policy.tag_ids["TASK:"])
     return [base + tag + rng.integers(3, 1700, k).tolist() for k in range(1, n + 1)]

@@ -312,9 +312,12 @@ def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
     from agent.reasoner.checkpoints import SHIPPED_TWIN
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
     from sim_twin.relabel import PolicySpec, decide_forced
-    reasoner = build_reasoner(ReasonerSpec(model=str(SHIPPED_TWIN), mode="ecot"))
+    # The decoder writes every step (no heads), on the arm's mean state (twin-v2 takes it).
+    reasoner = build_reasoner(ReasonerSpec(model=str(SHIPPED_TWIN), mode="ecot",
+                                           layout_heads=False))
     frame, instruction = synthetic(1)[0], "put the red cube in the bowl"
-    own, decision = reasoner.decide(frame, instruction, 0)
+    state = reasoner.policy.proprio_mean or None
+    own, decision = reasoner.decide(frame, instruction, 0, state)
     own_text = reasoner.policy_text(decision)
     engine, prompts = reasoner.scheduler.engine, []
     real_generate = engine.generate
@@ -324,15 +327,17 @@ def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
         return real_generate(requests)
 
     engine.generate = spy
-    assert decide_forced(reasoner, frame, instruction, 0, own_text, ecot.GRIPPER) == own
+    order = list(reasoner.scheduler.order)
+    last = order[-1]  # the scheduler's order: the reasoning steps, ACTION not among them
+    assert decide_forced(reasoner, frame, instruction, 0, own_text, last, state) == own
     assert len(prompts) == 1  # the action only
     prompts.clear()
     tok, tags = reasoner.policy.tokenizer, reasoner.policy.tag_ids
     given = ecot.format_trace([(ecot.TASK, "Lift the green bar."), (ecot.PLAN, "Grasp it, lift it."),
                                (ecot.VISIBLE, "a green bar [10, 20, 30, 40]")])
-    decide_forced(reasoner, frame, instruction, 0, given, ecot.VISIBLE)
-    later = ecot.BRIDGE_ORDER[ecot.BRIDGE_ORDER.index(ecot.VISIBLE) + 1:]
-    assert len(prompts) == len(later)  # each later reasoning step, then the action
+    decide_forced(reasoner, frame, instruction, 0, given, ecot.VISIBLE, state)
+    later = order[order.index(ecot.VISIBLE) + 1:]
+    assert len(prompts) == len(later) + 1  # each later reasoning step, then the action
     forced = list(tags[ecot.VISIBLE]) + tok.encode(" a green bar [10, 20, 30, 40]",
                                                    add_special_tokens=False)
     first = list(prompts[0])

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The twin policy's research pipeline, end to end and resumable (docs/training.md, sessions
-# 21-29): the expert's recordings, the conv tower with its layout heads, the decoder on the
+# 21-30): the expert's recordings, the conv tower with its layout heads, the decoder on the
 # frozen tower, the relation and stage heads, the free-running check and the closed loop.
+# Its DATA_DIR/dec/export, from session 29's run, is the shipped twin-v2.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #
@@ -60,6 +61,18 @@ train() {
   touch "$D/$run/done"
 }
 
+# The tower starts from twin-v1, the first shipped checkpoint; twin-v2 replaced it in the tree,
+# so it comes out of this repository's own history (no download).
+TWIN_V1_COMMIT=f863741
+twin_v1() {
+  local dir="$D/twin-v1"
+  if [ ! -f "$dir/agent/reasoner/checkpoints/twin-v1/config.json" ]; then
+    rm -rf "$dir" && mkdir -p "$dir"
+    git archive "$TWIN_V1_COMMIT" agent/reasoner/checkpoints/twin-v1 | tar -x -C "$dir"
+  fi
+  echo "$dir/agent/reasoner/checkpoints/twin-v1"
+}
+
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TESTS="$D/descentw-test,$D/downfirst-test"
 CKPT="$D/dec/export"
@@ -76,7 +89,7 @@ for stage in $STAGES; do
       ;;
     tower)  # the conv tower and its layout heads, from the shipped checkpoint (vis-c / vis-e)
       train vis --data "$TRAIN" --steps "$TOWER_STEPS" --batch-size 64 --warmup 100 --lr 1e-3 \
-        --vision-stem conv --init-from agent/reasoner/checkpoints/twin-v1 --box-weight 0.5 \
+        --vision-stem conv --init-from "$(twin_v1)" --box-weight 0.5 \
         --state-weight 1.0 --point-weight 1.0 --shift-px 8 --shift-labels --proprio --vision-only
       ;;
     decoder)  # the decoder on the frozen tower (dec-z's flags); the export keeps the tower's heads

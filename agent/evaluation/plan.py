@@ -28,11 +28,11 @@ TABLE1_MODES: tuple[str, ...] = ("ecot", "ecot-5step", "ecot-async", "ecot-quant
 STARTUP_S, BETWEEN_S = 25.0, 3.0
 
 
-SHIPPED = ROOT / "agent" / "reasoner" / "checkpoints" / "twin-v1"
+SHIPPED = ROOT / "agent" / "reasoner" / "checkpoints" / "twin-v2"
 
 
 def default_checkpoint() -> str:
-    """The shipped twin-v1 checkpoint when it is there, else `twin` (policy.model's resolution)."""
+    """The shipped twin-v2 checkpoint when it is there, else `twin` (policy.model's resolution)."""
     return str(SHIPPED) if (SHIPPED / "config.json").is_file() else "twin"
 
 

@@ -191,11 +191,17 @@ def model_check(cfg: AgentConfig) -> CheckResult:
 def model_files_check(cfg: AgentConfig) -> CheckResult:
     """The checkpoint directory `policy.model`: config.json, weights, and the unnorm_key in
     dataset_statistics.json."""
+    from ..reasoner.checkpoints import TINY_LAYOUTS, shipped_twin
     name = "model: checkpoint and unnorm_key"
-    ckpt = Path(cfg.policy.model).expanduser()
+    if cfg.policy.model in TINY_LAYOUTS:
+        return skipped(name, f"policy.model {cfg.policy.model!r}: a random checkpoint made "
+                             "locally on first use (tests and benchmarks, not a policy)")
+    ckpt = shipped_twin() if cfg.policy.model == "twin" else Path(cfg.policy.model).expanduser()
     if not ckpt.is_dir():
-        return failed(name, f"policy.model {cfg.policy.model!r}: no such directory (a checkpoint "
-                      "directory in HF layout, copied to the robot PC; no download at run time)")
+        where = f" ({ckpt})" if cfg.policy.model == "twin" else ""
+        return failed(name, f"policy.model {cfg.policy.model!r}{where}: no such directory (a "
+                      "checkpoint directory in HF layout, copied to the robot PC; no download "
+                      "at run time)")
     try:
         meta = json.loads((ckpt / "config.json").read_text())
     except (OSError, ValueError) as e:

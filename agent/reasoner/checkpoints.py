@@ -1,7 +1,7 @@
 """Resolving `policy.model`: a checkpoint directory, or `twin` / `tiny`.
 
     <dir>   a local HF-layout directory (twin layout or OpenVLA/ECoT layout)
-    twin    the shipped twin policy: $ECOT_TWIN_CHECKPOINT, else agent/reasoner/checkpoints/twin-v1;
+    twin    the shipped twin policy: $ECOT_TWIN_CHECKPOINT, else agent/reasoner/checkpoints/twin-v2;
             until a trained one is shipped, falls back to `tiny` (with a warning)
     tiny    a random twin-layout checkpoint, generated once into <cache_dir>/tiny-twin
             (`tiny-openvla`: the OpenVLA layout, into <cache_dir>/tiny-openvla)
@@ -15,7 +15,7 @@ from pathlib import Path
 
 log = logging.getLogger("ecot.reasoner")
 
-SHIPPED_TWIN = Path(__file__).parent / "checkpoints" / "twin-v1"
+SHIPPED_TWIN = Path(__file__).parent / "checkpoints" / "twin-v2"
 TINY_LAYOUTS: dict[str, str] = {"tiny": "twin", "tiny-twin": "twin", "tiny-openvla": "openvla"}
 TINY_VERSION = "v2"  # bump when make_tiny changes what it writes
 
@@ -39,11 +39,16 @@ def tiny_checkpoint(layout: str = "twin", cache_dir: str | Path | None = None) -
     return out
 
 
+def shipped_twin() -> Path:
+    """Where `twin` points: $ECOT_TWIN_CHECKPOINT, else the shipped twin-v2."""
+    return Path(os.environ.get("ECOT_TWIN_CHECKPOINT", SHIPPED_TWIN))
+
+
 def resolve_model(model: str, cache_dir: str | Path | None = None) -> Path:
     if model in TINY_LAYOUTS:
         return tiny_checkpoint(TINY_LAYOUTS[model], cache_dir)
     if model == "twin":
-        shipped = Path(os.environ.get("ECOT_TWIN_CHECKPOINT", SHIPPED_TWIN))
+        shipped = shipped_twin()
         if (shipped / "config.json").is_file():
             return shipped
         log.warning("no trained twin checkpoint at %s yet: using the random `tiny` one", shipped)
