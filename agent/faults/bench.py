@@ -24,8 +24,9 @@ from .logs import read_topic
 from .measure import MOVING_MPS, FaultResult, healthy_at_end, judge
 from .rig import AgentRun, RigError, make_config
 
-# A long episode: the arm keeps working through each fault (the expert takes ~10-20 s).
-EPISODE = {"count": 1, "max_duration_s": 120.0}
+# A long episode: the arm keeps working through each fault (the expert takes ~10-20 s). No
+# step limit: a flood of injected actions would count as the policy's steps.
+EPISODE = {"count": 1, "max_duration_s": 120.0, "max_steps": 0}
 RECOVER_S = 12.0
 
 

@@ -40,8 +40,11 @@ def free_port() -> int:
 
 def make_config(work_dir: Path, base: Path = SIM_CONFIG, **sections) -> Path:
     """`base` with fresh ports, a robot name and a run dir of its own; `sections` update it
-    (`{"safety": {"max_speed_mps": 0.5}}` replaces one field)."""
+    (`{"safety": {"max_speed_mps": 0.5}}` replaces one field). The policy is the twin's expert
+    unless `sections` names another: the faults are the agent's, and the expert's motion is
+    what docs/faults.md's figures were measured on (sim.yaml's default is the twin policy)."""
     cfg = yaml.safe_load(base.read_text())
+    cfg["policy"] = {"kind": "expert", "rate_hz": cfg.get("policy", {}).get("rate_hz", 5.0)}
     cfg["robot"] = f"f{os.getpid()}x{free_port()}"
     cfg.setdefault("bus", {})["anchor"] = f"tcp/127.0.0.1:{free_port()}"
     cfg.setdefault("arm", {})["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
