@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -13,32 +12,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def write_config(tmp_path: Path, **sections) -> Path:
-    """configs/sim.yaml with fresh ports, a robot name and a run dir of the test's own. Its
-    policy is the twin's expert unless a test names another: these tests are of the agent (the
-    processes, the bus, the safety ladder), and sim.yaml's own default is the twin policy."""
-    cfg = yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())
-    cfg["policy"] = {"kind": "expert", "rate_hz": cfg["policy"].get("rate_hz", 5.0)}
-    cfg["robot"] = f"t{os.getpid()}x{free_port()}"
-    cfg["bus"]["anchor"] = f"tcp/127.0.0.1:{free_port()}"
-    cfg["arm"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
-    cfg.setdefault("logger", {})["dir"] = str(tmp_path / "runs")
-    for name, values in sections.items():
-        cfg.setdefault(name, {}).update(values)
-    path = tmp_path / "config.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
+    """configs/sim.yaml with fresh ports, a robot name and a run dir of the test's own, and the
+    twin's expert unless a test names another policy: the fault bench's config
+    (`agent.faults.rig.make_config`), as these tests are of the agent too."""
+    from agent.faults.rig import make_config
+    return make_config(tmp_path, **sections)
 
 
 def agent_cmd(*args: str) -> list[str]:
