@@ -27,7 +27,8 @@ KEYS = Keys("panda1")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int = 40) -> Path:
+def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int = 40,
+           twin_states: tuple = ()) -> Path:
     q = DropQueue()
     settings = LoggerSettings(dir=str(tmp_path), drain_s=0.0, chunk_bytes=64_000)
     rec = Recorder(settings, KEYS.root, {"robot": "panda1"}, drops=q.drops_snapshot,
@@ -52,6 +53,8 @@ def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int 
         send(*run.status())
         if i % 10 == 5:
             send(*run.safety("clamp" if i < 30 else "workspace"))
+    for state in twin_states:
+        send(KEYS.twin_state, state)
     send(*run.episode("end", success=True))
     rec.tick()
     return Path(rec.files_closed[0])
@@ -89,6 +92,41 @@ def test_summary_json_has_counts_latency_reasoning_and_safety(recording, capsys)
     assert r["prefix_cache_hit_rate"] == pytest.approx(9 * 280 / sum(300 + 12 * i
                                                                       for i in range(9)), abs=1e-3)
     assert s["episodes"][0]["outcome"] == "success" and s["dropped_total"] == 0
+
+
+def _twin_state(i: int, ee, cube, bowl, name: str = "ep"):
+    from agent.bus.messages import TwinState
+    parked = [0.25, -0.5, -0.7, 0, 0, 0, 1]  # an object the task does not use
+    return TwinState(t_sim_s=0.02 * i, t_mono_ns=i, episode_id=name, task="twin-object/cube_bowl",
+                     ee_pose=(*ee, 1.0, 0.0, 0.0, 0.0), gripper_width_m=0.08,
+                     objects={"red_cube": [*cube, 0, 0, 0, 1], "bowl": [*bowl, 0, 0, 0, 1],
+                              "blue_cube": parked}, success=False,
+                     info={"object": "red_cube", "stages": [["red_cube", "in", "bowl"]]})
+
+
+def test_twin_episode_scene_summary(tmp_path, capsys):
+    """From the twin's privileged state: the hand low while beside the object (before it is
+    lifted), another object pushed, the object lifted; the parked ones are not counted."""
+    path = [((0.3, 0.0, 0.45), (0.6, 0.0, 0.02), (0.4, 0.2, 0.0)),
+            ((0.35, 0.1, 0.03), (0.6, 0.0, 0.02), (0.4, 0.2, 0.0)),    # low, 25 cm short
+            ((0.40, 0.2, 0.02), (0.6, 0.0, 0.02), (0.43, 0.24, 0.0)),  # through the bowl
+            ((0.6, 0.01, 0.02), (0.6, 0.0, 0.02), (0.43, 0.24, 0.0)),  # at the cube
+            ((0.6, 0.01, 0.10), (0.6, 0.01, 0.10), (0.43, 0.24, 0.0)),  # lifted
+            ((0.4, 0.2, 0.015), (0.4, 0.2, 0.10), (0.43, 0.24, 0.0))]  # low again, holding it
+    states = tuple(_twin_state(i, *row, name="tw") for i, row in enumerate(path))
+    rec = record(tmp_path, name="tw", steps=4, twin_states=states)
+    code, out = review(str(rec), "--json", capsys=capsys)
+    twin = json.loads(out)["episodes"][0]["twin"]
+    assert code == 0 and twin == {"object": "red_cube", "lifted": True, "low_far_z_m": 0.02,
+                                  "others_pushed_m": 0.05, "success": False}
+    code, text = review(str(rec), capsys=capsys)
+    assert ("twin: red_cube lifted; lowest TCP while beside it 0.020 m; other objects pushed "
+            "up to 0.050 m") in text
+    from agent.review.twin import twin_episode
+    assert twin_episode([]) is None
+    no_target = _twin_state(0, (0.3, 0.0, 0.45), (0.6, 0.0, 0.02), (0.4, 0.2, 0.0)).to_dict()
+    no_target["info"] = {"object": "green_bar"}  # not on the table
+    assert twin_episode([no_target]) is None
 
 
 def test_text_summary_plot_and_video(recording, tmp_path, capsys):

@@ -80,7 +80,8 @@ def is_indexed(path: str | Path) -> bool:
 
 # Topics kept decoded in a scan, by the end of their name.
 JSON_TOPICS = ("/policy/action", "/policy/trace", "/executor/command", "/safety/event",
-               "/safety/estop", "/supervisor/episode", "/logger/stats", "/executor/status")
+               "/safety/estop", "/supervisor/episode", "/logger/stats", "/executor/status",
+               "/twin/state")
 
 
 @dataclass

@@ -16,6 +16,7 @@ from collections import Counter, defaultdict
 
 from ..logger.stats import percentile
 from .reader import Scan, recordings, scan
+from .twin import twin_episode
 
 STAGES = ("capture_to_start", "reasoning", "ready_to_sent", "capture_to_sent")
 
@@ -115,7 +116,9 @@ def summarize_scans(scans: list[Scan]) -> dict:
     safety, clamps, lat = Counter(), Counter(), {k: [] for k in STAGES}
     traces, episodes = [], []
     for eid, parts in sorted(_episodes(scans).items()):
-        episodes.append(_episode_row(eid, parts))
+        row = _episode_row(eid, parts)
+        twin = twin_episode([o for s in parts for _, o in s.of("/twin/state")])
+        episodes.append(dict(row, twin=twin) if twin is not None else row)
         actions = [o for s in parts for _, o in s.of("/policy/action")]
         commands = [o for s in parts for _, o in s.of("/executor/command")]
         for stage, xs in latency_samples(actions, commands).items():
@@ -164,6 +167,12 @@ def render(s: dict) -> str:
         lines.append(f"episode {e['episode_id']}: {e['outcome']}, {e['duration_s']:.1f} s"
                      f"{' (' + e['reason'] + ')' if e['reason'] else ''}; mode {e['mode'] or '?'}"
                      f", \"{e['instruction']}\"")
+        if "twin" in e:
+            t, low = e["twin"], e["twin"]["low_far_z_m"]
+            lines.append(f"  twin: {t['object']} {'lifted' if t['lifted'] else 'never lifted'}"
+                         f"; lowest TCP while beside it "
+                         f"{'-' if low is None else '%.3f m' % low}; other objects pushed up "
+                         f"to {t['others_pushed_m']:.3f} m")
     lines += ["", f"messages per topic ({s['messages']} in all):"]
     width = max((len(t) for t in s["topics"]), default=10)
     lines += [f"  {t:<{width}}  {n:8d}" for t, n in s["topics"].items()]
