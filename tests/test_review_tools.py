@@ -127,6 +127,10 @@ def test_twin_episode_scene_summary(tmp_path, capsys):
     no_target = _twin_state(0, (0.3, 0.0, 0.45), (0.6, 0.0, 0.02), (0.4, 0.2, 0.0)).to_dict()
     no_target["info"] = {"object": "green_bar"}  # not on the table
     assert twin_episode([no_target]) is None
+    good = [st.to_dict() for st in states]
+    broken = dict(good[2], ee_pose=[0.4], objects={"red_cube": [0.6, 0.0, 0.02]})
+    assert twin_episode(good[:2] + [broken] + good[2:]) == twin  # a malformed state is skipped
+    assert twin_episode([{"objects": None}] + good) is None  # no start to measure from
 
 
 def test_text_summary_plot_and_video(recording, tmp_path, capsys):

@@ -35,21 +35,30 @@ def twin_episode(states: list[dict]) -> dict | None:
     object to follow)."""
     if not states:
         return None
-    target = task_object(states[0].get("info") or {})
-    start = {k: np.asarray(v[:3], float) for k, v in states[0]["objects"].items()
-             if v[2] > OFF_TABLE_Z_M}
+    try:
+        target = task_object(states[0].get("info") or {})
+        start = {k: np.asarray(v[:3], float) for k, v in states[0]["objects"].items()
+                 if v[2] > OFF_TABLE_Z_M}
+    except (AttributeError, KeyError, TypeError, ValueError, IndexError):
+        return None  # the first state is malformed: nothing to measure from
     if target not in start:
         return None
     low_far, lifted, pushed = None, False, 0.0
     for s in states:
-        ee = np.asarray(s["ee_pose"][:3], float)
-        obj = np.asarray(s["objects"][target][:3], float)
+        try:
+            ee = np.asarray(s["ee_pose"][:3], float)
+            obj = np.asarray(s["objects"][target][:3], float)
+        except (KeyError, TypeError, ValueError):  # a malformed state: not counted
+            continue
+        if ee.shape != (3,) or obj.shape != (3,):
+            continue
         lifted = lifted or obj[2] > start[target][2] + LIFT_M
         if not lifted and np.linalg.norm(ee[:2] - obj[:2]) > FAR_M:
             low_far = ee[2] if low_far is None else min(low_far, ee[2])
         for name, p0 in start.items():
-            if name != target:
-                moved = np.linalg.norm(np.asarray(s["objects"][name][:2], float) - p0[:2])
+            where = s["objects"].get(name)
+            if name != target and where is not None and len(where) >= 2:
+                moved = np.linalg.norm(np.asarray(where[:2], float) - p0[:2])
                 pushed = max(pushed, float(moved))
     return {"object": target, "lifted": bool(lifted),
             "low_far_z_m": None if low_far is None else round(float(low_far), 4),
