@@ -3,7 +3,6 @@ as a full forward without a cache, whether a request runs alone or among others 
 other times (a finished row's slot is refilled by the last row), prefix sharing, and clear
 failures."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,13 +10,14 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
+from agent.reasoner.checkpoints import SHIPPED_TWIN  # noqa: E402
 from agent.reasoner.engines import make_engine  # noqa: E402
 from agent.reasoner.engines.base import GenRequest  # noqa: E402
 from agent.reasoner.models.load import load_policy  # noqa: E402
 
 # The shipped checkpoint: trained, so its greedy choices are decisive (a random model's near-ties
 # would make "the same tokens" a test of float rounding rather than of the cache).
-SHIPPED = Path(__file__).resolve().parents[1] / "agent/reasoner/checkpoints/twin-v2"
+SHIPPED = SHIPPED_TWIN
 
 
 @pytest.fixture(scope="module")

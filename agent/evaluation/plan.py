@@ -28,12 +28,10 @@ TABLE1_MODES: tuple[str, ...] = ("ecot", "ecot-5step", "ecot-async", "ecot-quant
 STARTUP_S, BETWEEN_S = 25.0, 3.0
 
 
-SHIPPED = ROOT / "agent" / "reasoner" / "checkpoints" / "twin-v2"
-
-
 def default_checkpoint() -> str:
     """The shipped twin-v2 checkpoint when it is there, else `twin` (policy.model's resolution)."""
-    return str(SHIPPED) if (SHIPPED / "config.json").is_file() else "twin"
+    from agent.reasoner.checkpoints import SHIPPED_TWIN
+    return str(SHIPPED_TWIN) if (SHIPPED_TWIN / "config.json").is_file() else "twin"
 
 
 @dataclass(frozen=True)
