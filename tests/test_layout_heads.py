@@ -1,7 +1,6 @@
 """The layout heads (agent/reasoner/models/heads.py): VISIBLE OBJECTS and the gripper's pixel
 read off the tower's tokens, and written as the traces write them."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -96,7 +95,8 @@ def test_layout_text_parses_back_and_the_gripper_prefix_is_a_token_prefix():
     assert ecot.parse_boxes(lay.visible_text()) == list(lay.objects)
     full = "[90, 220, 91, 224, 93, 228, 95, 231, 97, 235]"
     assert ecot.parse_gripper(lay.gripper_prefix() + full[len("[90, 220,"):])[0] == (90, 220)
-    ckpt = Path(__file__).resolve().parents[1] / "agent" / "reasoner" / "checkpoints" / "twin-v2"
+    from agent.reasoner.checkpoints import SHIPPED_TWIN
+    ckpt = SHIPPED_TWIN
     tok = PreTrainedTokenizerFast.from_pretrained(ckpt)
     pre = tok.encode(" " + lay.gripper_prefix(), add_special_tokens=False)
     assert tok.encode(" " + full, add_special_tokens=False)[:len(pre)] == pre

@@ -3,7 +3,6 @@ as a full forward without a cache, whether a request runs alone or among others 
 other times (a finished row's slot is refilled by the last row), prefix sharing, and clear
 failures."""
 
-
 import numpy as np
 import pytest
 
