@@ -1,7 +1,6 @@
 """The layout heads (agent/reasoner/models/heads.py): VISIBLE OBJECTS and the gripper's pixel
 read off the tower's tokens, and written as the traces write them."""
 
-
 import numpy as np
 import pytest
 import torch
