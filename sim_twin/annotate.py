@@ -22,6 +22,7 @@ import numpy as np
 from agent.reasoner import ecot
 from agent.reasoner.plan import plan_steps, subtask_reason
 
+from .expert import ExpertParams
 from .objects import spec
 
 LABEL_PX = 256
@@ -130,8 +131,11 @@ def _relation(delta) -> str:
 class Labeler:
     """The labels of one episode's steps (one string per step, the ACTION text excluded)."""
 
-    def __init__(self, episode, camera: Camera, target_phrase: str = ""):
-        self.episode, self.camera = episode, camera
+    def __init__(self, episode, camera: Camera, target_phrase: str = "",
+                 hover_m: float = ExpertParams.hover_m):
+        """`hover_m`: the expert's approach height over the object (ExpertParams.hover_m):
+        while approaching, MOVE REASONING names "below" only while the TCP is above it."""
+        self.episode, self.camera, self.hover_m = episode, camera, hover_m
         names = episode.names
         first = episode.stages[0].object
         self.noun = {b: names.get(b, spec(b).name()) for b in names}
@@ -198,7 +202,9 @@ class Labeler:
         o = self.noun[stage.object]
         p = self.noun.get(stage.place, "")
         obj = np.asarray(r.objects[stage.object][:3], float)
-        if r.phase in ("approach", "descend"):
+        if r.phase == "approach":
+            what, delta = f"the {o}", _approach_delta(obj, r.tcp_m, self.hover_m)
+        elif r.phase == "descend":
             what, delta = f"the {o}", obj - r.tcp_m
         elif r.phase in ("carry", "lower") and stage.place:
             what, delta = f"the {p}", np.asarray(r.objects[stage.place][:3], float) - obj
@@ -213,6 +219,19 @@ class Labeler:
         else:
             return f"The task is complete, so {_should(move)}."
         return f"{_sentence(what + ' is ' + _relation(delta) + ' the gripper')[:-1]}, so {_should(move)}."
+
+
+def _approach_delta(obj, tcp_m, hover_m: float) -> np.ndarray:
+    """The object's offset from the TCP while approaching, its height against the hover point
+    (`hover_m` over the object): "below" while the TCP is above that height, no vertical side at
+    it or under it. The object itself is below the TCP the whole approach, yet the expert goes
+    down only to the hover point (the straight line reaches it over the object, `--down-first`
+    travels at it), so "below" told a policy nothing about when to stop going down: twin-v2's
+    hand went down to the table far from the object (docs/training.md, session 30)."""
+    delta = np.asarray(obj, float) - np.asarray(tcp_m, float)
+    over_hover = delta[2] + hover_m  # the hover point's height minus the TCP's
+    delta[2] = over_hover if over_hover < -RELATION_M else 0.0
+    return delta
 
 
 def _should(move: str) -> str:

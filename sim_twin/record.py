@@ -162,7 +162,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
 
     ep = sim.episode
     camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
-    labeler = Labeler(ep, camera, task.extra.get("target", ""))
+    labeler = Labeler(ep, camera, task.extra.get("target", ""), hover_m=expert.params.hover_m)
 
     def oracle(step, state, label) -> str:
         """The expert's trace for the state reached (MOVE from this label alone)."""

@@ -197,12 +197,37 @@ def test_move_reasoning_sides_read_back_as_the_target_lies_from_the_gripper():
     cube = np.array(objects[ep.stages[0].object][:3])
     offsets = [np.array(o) for o in ([0.1, 0.1, 0.1], [-0.1, -0.1, -0.1], [0.1, -0.1, 0.0],
                                      [0.0, 0.0, -0.2], [-0.05, 0.08, 0.05])]
-    records = [StepRecord(cube - o, objects, np.zeros(7), "approach", 0) for o in offsets]
+    records = [StepRecord(cube - o, objects, np.zeros(7), "descend", 0) for o in offsets]
     for off, text in zip(offsets, Labeler(ep, cam).label(records)):
         words = ecot.relation_words(ecot.parse_trace(text).get(ecot.MOVE_REASONING))
         for axis, (neg, pos) in enumerate(ecot.RELATION_PAIRS):
             expect = None if abs(off[axis]) <= RELATION_M else pos if off[axis] > 0 else neg
             assert words[axis] == expect, (off, text)
+
+
+def test_approach_says_below_only_above_the_hover_height():
+    """While approaching, the vertical side is the hover point's (the expert's `hover_m` over
+    the object), not the object's: "below" above that height, no vertical side at it or under
+    it, and the sideways sides as before."""
+    from sim_twin.annotate import RELATION_M, Labeler, StepRecord
+    from sim_twin.expert import ExpertParams
+    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
+    from sim_twin.sim import TwinSim
+    from sim_twin.tasks import get_task
+    sim = TwinSim(build_model(500, W, H), get_task("twin-object/cube_bowl"), 3)
+    ep = sim.episode
+    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
+    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
+    cube = np.array(objects[ep.stages[0].object][:3])
+    hover = ExpertParams().hover_m
+    # (the TCP's height over the cube, whether "below" is named)
+    cases = [(hover + 0.2, True), (hover + 2 * RELATION_M, True), (hover + RELATION_M / 2, False),
+             (hover, False), (hover - 0.05, False), (0.02, False)]
+    records = [StepRecord(cube + [-0.1, 0.1, z], objects, np.zeros(7), "approach", 0)
+               for z, _ in cases]
+    for (z, below), text in zip(cases, Labeler(ep, cam).label(records)):
+        words = ecot.relation_words(ecot.parse_trace(text).get(ecot.MOVE_REASONING))
+        assert words == ("in front of", "to the right of", "below" if below else None), (z, text)
 
 
 def test_drifted_demonstrations_label_the_experts_path_not_the_pushed_one(tmp_path):
