@@ -22,7 +22,6 @@ import numpy as np
 from agent.reasoner import ecot
 from agent.reasoner.plan import plan_steps, subtask_reason
 
-from .expert import ExpertParams
 from .objects import spec
 
 LABEL_PX = 256
@@ -132,9 +131,10 @@ class Labeler:
     """The labels of one episode's steps (one string per step, the ACTION text excluded)."""
 
     def __init__(self, episode, camera: Camera, target_phrase: str = "",
-                 hover_m: float = ExpertParams.hover_m):
-        """`hover_m`: the expert's approach height over the object (ExpertParams.hover_m):
-        while approaching, MOVE REASONING names "below" only while the TCP is above it."""
+                 hover_m: float | None = None):
+        """`hover_m` (the expert's ExpertParams.hover_m; the recorder's `--hover-labels`):
+        while approaching, MOVE REASONING names "below" only while the TCP is above that height
+        over the object (`_approach_delta`); None: the object's own side, as twin-v2's data."""
         self.episode, self.camera, self.hover_m = episode, camera, hover_m
         names = episode.names
         first = episode.stages[0].object
@@ -202,9 +202,9 @@ class Labeler:
         o = self.noun[stage.object]
         p = self.noun.get(stage.place, "")
         obj = np.asarray(r.objects[stage.object][:3], float)
-        if r.phase == "approach":
+        if r.phase == "approach" and self.hover_m is not None:
             what, delta = f"the {o}", _approach_delta(obj, r.tcp_m, self.hover_m)
-        elif r.phase == "descend":
+        elif r.phase in ("approach", "descend"):
             what, delta = f"the {o}", obj - r.tcp_m
         elif r.phase in ("carry", "lower") and stage.place:
             what, delta = f"the {p}", np.asarray(r.objects[stage.place][:3], float) - obj

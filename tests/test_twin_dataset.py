@@ -206,9 +206,9 @@ def test_move_reasoning_sides_read_back_as_the_target_lies_from_the_gripper():
 
 
 def test_approach_says_below_only_above_the_hover_height():
-    """While approaching, the vertical side is the hover point's (the expert's `hover_m` over
-    the object), not the object's: "below" above that height, no vertical side at it or under
-    it, and the sideways sides as before."""
+    """With `hover_m` (the recorder's --hover-labels), the vertical side while approaching is
+    the hover point's, not the object's: "below" above that height, no vertical side at it or
+    under it, and the sideways sides as before; without it, "below" all the way down."""
     from sim_twin.annotate import RELATION_M, Labeler, StepRecord
     from sim_twin.expert import ExpertParams
     from sim_twin.scene import CAMERA_FOVY_DEG, build_model
@@ -220,14 +220,18 @@ def test_approach_says_below_only_above_the_hover_height():
     objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
     cube = np.array(objects[ep.stages[0].object][:3])
     hover = ExpertParams().hover_m
+    labeler = Labeler(ep, cam, hover_m=hover)
     # (the TCP's height over the cube, whether "below" is named)
     cases = [(hover + 0.2, True), (hover + 2 * RELATION_M, True), (hover + RELATION_M / 2, False),
              (hover, False), (hover - 0.05, False), (0.02, False)]
     records = [StepRecord(cube + [-0.1, 0.1, z], objects, np.zeros(7), "approach", 0)
                for z, _ in cases]
-    for (z, below), text in zip(cases, Labeler(ep, cam).label(records)):
+    for (z, below), text in zip(cases, labeler.label(records)):
         words = ecot.relation_words(ecot.parse_trace(text).get(ecot.MOVE_REASONING))
         assert words == ("in front of", "to the right of", "below" if below else None), (z, text)
+    for (z, _), text in zip(cases, Labeler(ep, cam).label(records)):
+        words = ecot.relation_words(ecot.parse_trace(text).get(ecot.MOVE_REASONING))
+        assert words == ("in front of", "to the right of", "below"), (z, text)
 
 
 def test_drifted_demonstrations_label_the_experts_path_not_the_pushed_one(tmp_path):

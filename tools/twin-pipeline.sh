@@ -2,9 +2,13 @@
 # The twin policy's research pipeline, end to end and resumable (docs/training.md, sessions
 # 21-30): the expert's recordings, the conv tower with its layout heads, the decoder on the
 # frozen tower, the relation and stage heads, the free-running check and the closed loop.
-# Its DATA_DIR/dec/export, from session 29's run, is the shipped twin-v2.
+# Its DATA_DIR/dec/export, from session 29's run, is twin-v2. Session 31's stages, not in the
+# default ones: `record-hover` records the same episodes (but descent-b75) with the recorder's
+# --hover-labels (sim_twin/annotate.py), and `finetune` starts from twin-v2 and fits its decoder
+# and heads to them, into DATA_DIR/dec3/export.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
+#   tools/twin-pipeline.sh DATA_DIR record-hover finetune
 #
 # The recordings and training runs skip what is already done (a recording moves into place only
 # when complete, a training run resumes from its state.pt), so after a crash or a restart with the
@@ -22,8 +26,10 @@ D=${1:?usage: tools/twin-pipeline.sh DATA_DIR [record|tower|decoder|relation|sta
 shift
 STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
-  case $stage in record|tower|decoder|relation|stage|check|loop) ;;
-    *) echo "unknown stage '$stage' (record tower decoder relation stage check loop)" >&2; exit 2 ;;
+  case $stage in record|tower|decoder|relation|stage|check|loop|record-hover|finetune) ;;
+    *) echo "unknown stage '$stage' (record tower decoder relation stage check loop" \
+            "record-hover finetune)" >&2
+       exit 2 ;;
   esac
 done
 TOWER_STEPS=${TOWER_STEPS:-2400}
@@ -73,7 +79,20 @@ twin_v1() {
   echo "$dir/agent/reasoner/checkpoints/twin-v1"
 }
 
+# twin-v2, the decoder `finetune` starts from, as committed before session 31.
+TWIN_V2_COMMIT=68d48d5
+twin_v2() {
+  local dir="$D/twin-v2"
+  if [ ! -f "$dir/agent/reasoner/checkpoints/twin-v2/config.json" ]; then
+    rm -rf "$dir" && mkdir -p "$dir"
+    git archive "$TWIN_V2_COMMIT" agent/reasoner/checkpoints/twin-v2 | tar -x -C "$dir"
+  fi
+  echo "$dir/agent/reasoner/checkpoints/twin-v2"
+}
+
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
+TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
+TESTS3="$D/descentw-testh,$D/downfirst-testh"
 TESTS="$D/descentw-test,$D/downfirst-test"
 CKPT="$D/dec/export"
 
@@ -86,6 +105,15 @@ for stage in $STAGES; do
       record downfirst-a15 --episodes 15 --seed 80000 --down-first
       record descent-b75 --episodes 75 --seed 70025 --noise 1.0 --noise-kind descent-wide
       record downfirst-a35 --episodes 35 --seed 80015 --down-first
+      ;;
+    record-hover)  # record's sets (but descent-b75) with the hover-height labels
+      record descentw-testh --episodes 3 --seed 90000 --noise 1.0 --noise-kind descent-wide \
+        --hover-labels
+      record downfirst-testh --episodes 3 --seed 91000 --down-first --hover-labels
+      record descent-b25h --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
+        --hover-labels
+      record downfirst-a15h --episodes 15 --seed 80000 --down-first --hover-labels
+      record downfirst-a35h --episodes 35 --seed 80015 --down-first --hover-labels
       ;;
     tower)  # the conv tower and its layout heads, from the shipped checkpoint (vis-c / vis-e)
       train vis --data "$TRAIN" --steps "$TOWER_STEPS" --batch-size 64 --warmup 100 --lr 1e-3 \
@@ -108,6 +136,17 @@ for stage in $STAGES; do
       say "stage head into $CKPT"
       python -m agent.training.stage --data "$TRAIN" --checkpoint "$CKPT" --test "$TESTS" \
         --no-progress >"$D/stage-fit.json" 2>>"$LOG"
+      ;;
+    finetune)  # twin-v2's decoder on the hover-height labels (its tower frozen), then the heads
+      train dec3 --data "$D/descent-b25h*3,$D/downfirst-a15h*2,$D/downfirst-a35h*2" --steps 500 \
+        --init-from "$(twin_v2)" --vision-stem conv --freeze-vision --image-pos \
+        --order gripper-first --gripper-points 1 --shift-px 5 --shift-labels --proprio --lr 3e-4 \
+        --warmup 30 --side-weight 5 --relation-weight 5 --side-flip 0.5 --side-flip-full
+      say "relation and stage heads into $D/dec3/export"
+      python -m agent.training.relation --data "$TRAIN3" --checkpoint "$D/dec3/export" \
+        --test "$TESTS3" --no-progress >>"$LOG" 2>&1
+      python -m agent.training.stage --data "$TRAIN3" --checkpoint "$D/dec3/export" \
+        --test "$TESTS3" --no-progress >"$D/stage-fit-dec3.json" 2>>"$LOG"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
