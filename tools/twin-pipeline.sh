@@ -67,28 +67,20 @@ train() {
   touch "$D/$run/done"
 }
 
-# The tower starts from twin-v1, the first shipped checkpoint; twin-v2 replaced it in the tree,
-# so it comes out of this repository's own history (no download).
-TWIN_V1_COMMIT=f863741
-twin_v1() {
-  local dir="$D/twin-v1"
-  if [ ! -f "$dir/agent/reasoner/checkpoints/twin-v1/config.json" ]; then
+# from_history NAME COMMIT: the checkpoint agent/reasoner/checkpoints/NAME as COMMIT has it,
+# out of this repository's own history (no download), into DATA_DIR/NAME; prints its path.
+from_history() {
+  local name=$1 commit=$2 dir="$D/$1"
+  if [ ! -f "$dir/agent/reasoner/checkpoints/$name/config.json" ]; then
     rm -rf "$dir" && mkdir -p "$dir"
-    git archive "$TWIN_V1_COMMIT" agent/reasoner/checkpoints/twin-v1 | tar -x -C "$dir"
+    git archive "$commit" "agent/reasoner/checkpoints/$name" | tar -x -C "$dir"
   fi
-  echo "$dir/agent/reasoner/checkpoints/twin-v1"
+  echo "$dir/agent/reasoner/checkpoints/$name"
 }
-
-# twin-v2, the decoder `finetune` starts from, as committed before session 31.
-TWIN_V2_COMMIT=68d48d5
-twin_v2() {
-  local dir="$D/twin-v2"
-  if [ ! -f "$dir/agent/reasoner/checkpoints/twin-v2/config.json" ]; then
-    rm -rf "$dir" && mkdir -p "$dir"
-    git archive "$TWIN_V2_COMMIT" agent/reasoner/checkpoints/twin-v2 | tar -x -C "$dir"
-  fi
-  echo "$dir/agent/reasoner/checkpoints/twin-v2"
-}
+# The tower starts from twin-v1, the first shipped checkpoint, which twin-v2 replaced in the
+# tree; `finetune` starts from twin-v2 as committed before session 31.
+twin_v1() { from_history twin-v1 f863741; }
+twin_v2() { from_history twin-v2 68d48d5; }
 
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
