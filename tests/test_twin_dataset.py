@@ -158,18 +158,24 @@ def test_the_writer_refuses_policy_traces_it_was_not_set_up_for(tmp_path):
     assert rollouts.next_index == 0  # nothing half-written
 
 
+def _cube_bowl_scene():
+    """twin-object/cube_bowl at seed 3: (its episode, the label camera, the object poses as
+    StepRecord takes them, the cube's position)."""
+    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
+    from sim_twin.sim import TwinSim
+    from sim_twin.tasks import get_task
+    sim = TwinSim(build_model(500, W, H), get_task("twin-object/cube_bowl"), 3)
+    ep = sim.episode
+    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
+    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
+    return ep, cam, objects, np.array(objects[ep.stages[0].object][:3])
+
+
 def test_planned_path_labels_follow_the_experts_labels_not_the_executed_path():
     """A relabelled rollout's GRIPPER POSITION: this step's TCP, then where the expert's labels
     lead from it; a demonstration's: the TCP's recorded positions at the next steps."""
     from sim_twin.annotate import GRIPPER_POINTS, Labeler, StepRecord
-    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
-    from sim_twin.sim import TwinSim
-    from sim_twin.tasks import get_task
-    task = get_task("twin-object/cube_bowl")
-    sim = TwinSim(build_model(500, W, H), task, 3)
-    ep = sim.episode
-    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
-    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
+    ep, cam, objects, _ = _cube_bowl_scene()
     label = np.array([0.02, 0.0, -0.01, 0, 0, 0, 1.0])
     # The executed path goes the other way from the labels (a policy that moves wrongly).
     tcps = [np.array([0.45 - 0.02 * t, 0.0, 0.3]) for t in range(8)]
@@ -187,14 +193,7 @@ def test_move_reasoning_sides_read_back_as_the_target_lies_from_the_gripper():
     """`ecot.relation_words` reads the labeler's MOVE REASONING back: per axis, the side the
     target lies on from the TCP (beyond RELATION_M), None where it is level."""
     from sim_twin.annotate import RELATION_M, Labeler, StepRecord
-    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
-    from sim_twin.sim import TwinSim
-    from sim_twin.tasks import get_task
-    sim = TwinSim(build_model(500, W, H), get_task("twin-object/cube_bowl"), 3)
-    ep = sim.episode
-    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
-    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
-    cube = np.array(objects[ep.stages[0].object][:3])
+    ep, cam, objects, cube = _cube_bowl_scene()
     offsets = [np.array(o) for o in ([0.1, 0.1, 0.1], [-0.1, -0.1, -0.1], [0.1, -0.1, 0.0],
                                      [0.0, 0.0, -0.2], [-0.05, 0.08, 0.05])]
     records = [StepRecord(cube - o, objects, np.zeros(7), "descend", 0) for o in offsets]
@@ -211,14 +210,7 @@ def test_approach_says_below_only_above_the_hover_height():
     under it, and the sideways sides as before; without it, "below" all the way down."""
     from sim_twin.annotate import RELATION_M, Labeler, StepRecord
     from sim_twin.expert import ExpertParams
-    from sim_twin.scene import CAMERA_FOVY_DEG, build_model
-    from sim_twin.sim import TwinSim
-    from sim_twin.tasks import get_task
-    sim = TwinSim(build_model(500, W, H), get_task("twin-object/cube_bowl"), 3)
-    ep = sim.episode
-    cam = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, W, H)
-    objects = {k: [float(v) for v in p] for k, p in sim.object_poses().items()}
-    cube = np.array(objects[ep.stages[0].object][:3])
+    ep, cam, objects, cube = _cube_bowl_scene()
     hover = ExpertParams().hover_m
     labeler = Labeler(ep, cam, hover_m=hover)
     # (the TCP's height over the cube, whether "below" is named)
