@@ -111,6 +111,11 @@ class Safety:
             return CommandResult(ok, self.ladder.state, self.ladder.reason if ok else
                                  (events[0].detail if events else self.ladder.reason))
 
+    def session_started(self, now_ns: int | None = None) -> None:
+        """The arm's session is up after `arm`: `stop_after_s` of silence counts from now."""
+        with self._lock:
+            self.ladder.session_started(time.monotonic_ns() if now_ns is None else now_ns)
+
     def hold(self, reason: str) -> CommandResult:
         """Drop the current action now (the policy is gone, say): decelerate and hold, armed."""
         with self._lock:

@@ -81,6 +81,12 @@ class SafetyLadder:
         self._expires_at_ns = None
         return self._go(ARMED, "armed by the operator", "arm")
 
+    def session_started(self, now_ns: int) -> None:
+        """The arm's session is up (engaging blocks on the node: a second or more on a slow
+        host): the silence before the first action counts from here, not from `arm`."""
+        if self.armed and self._valid_at_ns is not None:
+            self._valid_at_ns = max(self._valid_at_ns, now_ns)
+
     def applied(self, now_ns: int, stamp_ns: int, ttl_s: float) -> list[SafetyDecisionEvent]:
         """A valid, fresh action was applied: move until it is `ttl_s` old."""
         assert self.armed, "apply actions only while armed"

@@ -92,9 +92,15 @@ class ArmMachine(Verbs):
                 if now >= next_tick:
                     self.tick()
                     next_tick = max(next_tick + period_ns, now)
-                    continue
+                    # What came during the tick goes before the next one: ticks that run late
+                    # (a loaded host) are back to back, and targets waited behind them for
+                    # seconds until the stop watchdog ended the session.
+                    wait_s = 0.0
+                else:
+                    wait_s = (next_tick - now) * 1e-9
                 try:
-                    event = self._queue.get(timeout=(next_tick - now) * 1e-9)
+                    event = (self._queue.get(timeout=wait_s) if wait_s > 0
+                             else self._queue.get_nowait())
                 except queue.Empty:
                     continue
                 self._batch(event)

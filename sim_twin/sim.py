@@ -8,13 +8,13 @@ xyz m + quaternion xyzw.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from . import control
+from .fairlock import FairRLock
 from .gripper import MAX_WIDTH_M, GripperModel, GripperReading
 from .objects import COLOURS, POOL
 from .scene import (ARM_JOINTS, CAMERA_NAME, FINGER_JOINTS, HEADLIGHT_AMBIENT, HEADLIGHT_DIFFUSE,
@@ -48,7 +48,7 @@ class TwinSim:
                  gains: control.ImpedanceGains = control.ImpedanceGains(),
                  budget: control.Budget = control.Budget()):
         self.model, self.data = model, mujoco.MjData(model)
-        self.lock = threading.RLock()
+        self.lock = FairRLock()  # the arm thread's 100 Hz readings never wait behind physics
         self.gains, self.budget = gains, budget
         self.dt_s = float(model.opt.timestep)
         self._site = model.site("tcp").id

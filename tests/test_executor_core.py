@@ -260,3 +260,25 @@ def test_a_settle_longer_than_the_nodes_longest_disarms(ex):
     limit = ex.safety.limits.max_stop_settle_s
     tick(ex, int((0.03 + limit + 0.1) * 1e9))
     assert ex.state == "disarmed" and "stops the session" in ex.reason
+
+
+class SlowEngageArm(FakeArm):
+    """A node that takes longer than `stop_after_s` to start a session (a loaded twin)."""
+
+    def engage(self):
+        import time
+        time.sleep(1.1)
+        super().engage()
+
+
+def test_a_slow_session_start_does_not_count_as_policy_silence():
+    e = Executor(SlowEngageArm(), Safety(SafetyLimits(), policy_period_s=0.2))
+    e.set_episode("e1")
+    tick(e, 1 * MS)
+    assert e.arm_request(True, 1 * MS) == ""
+    # 1.15 s after the request, 0.05 s after the session started: armed, waiting for an action.
+    tick(e, 1150 * MS)
+    assert e.state != "disarmed", e.reason
+    offer(e, act(1, 1140 * MS), 1140 * MS)
+    tick(e, 1160 * MS)
+    assert e.state == "moving"

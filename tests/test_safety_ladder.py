@@ -255,3 +255,13 @@ def test_a_settling_state_may_be_old_but_moves_nothing_and_a_longer_pause_disarm
 def test_max_stop_settle_s_is_checked(bad):
     with pytest.raises(ValueError, match="max_stop_settle_s"):
         SafetyLimits(max_stop_settle_s=bad)
+
+
+def test_silence_counts_from_the_session_start_not_the_arm_request():
+    s = armed_safety()  # armed at 1 ns; the node's session took 1.5 s to come up
+    s.session_started(1500 * MS)
+    assert s.tick(2400 * MS, HOME, OK).kind == "hold"  # 2.4 s after arming, 0.9 s of silence
+    assert s.tick(2501 * MS, HOME, OK).kind == "stop"
+    s2 = armed_safety()
+    s2.session_started(0)  # never moves the silence clock back
+    assert s2.tick(1001 * MS, HOME, OK).kind == "stop"

@@ -201,6 +201,8 @@ class ExecutorProcess:
                     next_ns = now + period_ns
             last_tick = now
             answers = self._serve_requests()
+            if answers:  # a verb may block (arming waits for the node's session): tick after it
+                now = time.monotonic_ns()
             self._poll_action()
             self._publish(self.ex.tick(now))
             for done, error in answers:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,12 +135,17 @@ class Executor:
         result = self.safety.arm(confirmed, now_ns)
         if not result.ok:
             return result.reason
+        started = time.monotonic_ns()
         try:
             self.arm.engage()
         except Exception as e:  # the node refused: lease held, faulted, unreachable
             self.counters["engage_failures"] += 1
             self.safety.disarm(f"the arm refused a session: {e}")
             return f"the arm refused: {e}"
+        # Engaging blocks on the node (a second or more on a loaded host): the silence before
+        # the first action counts from the session's start, not from the arm request.
+        took = time.monotonic_ns() - started
+        self.safety.session_started((started if now_ns is None else now_ns) + took)
         return ""
 
     def disarm(self, reason: str) -> None:
