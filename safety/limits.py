@@ -99,8 +99,9 @@ class SafetyLimits:
     # decelerate and hold. 0.5 s: the policy config's default TTL, 2.5 Bridge periods. Must be
     # below stop_after_s.
     max_action_ttl_s: float = 0.5
-    # No valid action for this long (since the last one applied, or since arming): stop and
-    # disarm. 1 s: deoxys' and polymetis' silence-to-stop; at most franka-node's own 2 s.
+    # No valid action for this long (since the last one applied, or since the arm's session
+    # started after arming): stop and disarm. 1 s: deoxys' and polymetis' silence-to-stop; at
+    # most franka-node's own 2 s.
     stop_after_s: float = 1.0
     # A measured state older than this is not a pose to move from: stop and disarm.
     # 0.1 s: half franka-node's 0.2 s silence-to-hold.
