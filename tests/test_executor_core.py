@@ -1,6 +1,8 @@
 """The executor's tick against a fake arm (the real arm cannot run here; the full path over the
 twin is in tests/test_agent_integration.py). The safety layer is the real one."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -266,7 +268,6 @@ class SlowEngageArm(FakeArm):
     """A node that takes longer than `stop_after_s` to start a session (a loaded twin)."""
 
     def engage(self):
-        import time
         time.sleep(1.1)
         super().engage()
 
