@@ -19,39 +19,56 @@ SQRT3 = math.sqrt(3.0)
 
 
 # -- quaternions (x, y, z, w), scalar code: this runs at 1 kHz ---------------------------------
+# The `_q*` / `_rv*` helpers work on plain float tuples: a numpy call on a 3- or 4-vector costs
+# about a microsecond of overhead, and the controller step makes dozens (docs/twin.md, "The
+# twin's physics cost").
 
-def quat_mul(a, b) -> np.ndarray:
+def _qmul(a, b) -> tuple:
     """a ⊗ b (apply b, then a)."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array((aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz))
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
 
 
-def quat_from_rotvec(r) -> np.ndarray:
-    x, y, z = r
+def _qrot(x, y, z) -> tuple:
+    """The quaternion of rotation vector (x, y, z)."""
     angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
-        return np.array((0.0, 0.0, 0.0, 1.0))
+        return (0.0, 0.0, 0.0, 1.0)
     s = math.sin(angle / 2) / angle
-    return np.array((x * s, y * s, z * s, math.cos(angle / 2)))
+    return (x * s, y * s, z * s, math.cos(angle / 2))
 
 
-def rotvec_between(q_from, q_to) -> np.ndarray:
+def _rvbetween(q_from, q_to) -> tuple:
     """The base-frame rotation vector taking `q_from` to `q_to`, angle in [0, pi]."""
     fx, fy, fz, fw = q_from
-    x, y, z, w = quat_mul(q_to, (-fx, -fy, -fz, fw))
+    x, y, z, w = _qmul(q_to, (-fx, -fy, -fz, fw))
     if w < 0:
         x, y, z, w = -x, -y, -z, -w
     s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
-        return np.zeros(3)
+        return (0.0, 0.0, 0.0)
     k = 2.0 * math.atan2(s, w) / s
-    return np.array((x * k, y * k, z * k))
+    return (x * k, y * k, z * k)
 
 
-def _norm(v) -> float:
-    return math.sqrt(float(v @ v))
+def _qunit(q) -> tuple:
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
+
+
+def _norm3(x, y, z) -> float:
+    return math.sqrt(x * x + y * y + z * z)
+
+
+def _clip3(x, y, z, limit) -> tuple:
+    n = _norm3(x, y, z)
+    if n <= limit:
+        return (x, y, z)
+    k = limit / n
+    return (x * k, y * k, z * k)
 
 
 @dataclass(frozen=True)
@@ -92,68 +109,81 @@ def _approach(distance, velocity, v_max, a_max, dt):
     return velocity + np.clip(goal - velocity, -a_max * dt, a_max * dt)
 
 
-def _clip_norm(v, limit):
-    n = _norm(v)
-    return v if n <= limit else v * (limit / n)
+def _approach1(distance: float, velocity: float, v_max: float, a_max: float, dt: float) -> float:
+    """`_approach` for one axis, in floats."""
+    goal = math.copysign(min(v_max, math.sqrt(2.0 * a_max * abs(distance))), distance)
+    return velocity + min(max(goal - velocity, -a_max * dt), a_max * dt)
 
 
 class CartesianOtg:
-    """The desired pose (xyz m, quaternion xyzw) walking toward `target` under the budget."""
+    """The desired pose (xyz m, quaternion xyzw) walking toward `target` under the budget.
+    Its state lives in floats between steps; the array properties are copies for readers."""
 
     def __init__(self, pose, budget: Budget):
         self.budget = budget
-        self.position = np.array(pose[:3], dtype=float)
-        self.quaternion = np.array(pose[3:], dtype=float)
-        self.velocity = np.zeros(3)
-        self.angular_velocity = np.zeros(3)
+        self._p = tuple(float(x) for x in pose[:3])
+        self._q = tuple(float(x) for x in pose[3:])
+        self._v, self._w = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
         self.target = np.array(pose, dtype=float)
+
+    position = property(lambda self: np.array(self._p))
+    quaternion = property(lambda self: np.array(self._q))
+    velocity = property(lambda self: np.array(self._v))
+    angular_velocity = property(lambda self: np.array(self._w))
 
     def step(self, dt, measured_position, measured_quaternion):
         b = self.budget
-        d = self.target[:3] - self.position
-        self.velocity = _approach(d, self.velocity, b.velocity_mps / SQRT3,
-                                  b.acceleration_mps2 / SQRT3, dt)
-        snap = np.abs(d) <= np.abs(self.velocity) * dt + 1e-7
-        slow = np.abs(self.velocity) <= b.acceleration_mps2 / SQRT3 * dt * 2
-        self.position = np.where(snap & slow, self.target[:3], self.position + self.velocity * dt)
-        self.velocity = np.where(snap & slow, 0.0, self.velocity)
-        self._step_rotation(dt)
-        self._leash(measured_position, measured_quaternion)
+        v_max, a_max = b.velocity_mps / SQRT3, b.acceleration_mps2 / SQRT3
+        slow_below = a_max * dt * 2
+        t = self.target.tolist()
+        p, v = [], []
+        for i in range(3):
+            d = t[i] - self._p[i]
+            vi = _approach1(d, self._v[i], v_max, a_max, dt)
+            if abs(d) <= abs(vi) * dt + 1e-7 and abs(vi) <= slow_below:
+                p.append(t[i])
+                v.append(0.0)
+            else:
+                p.append(self._p[i] + vi * dt)
+                v.append(vi)
+        self._p, self._v = tuple(p), tuple(v)
+        self._step_rotation(dt, tuple(t[3:]))
+        self._leash(tuple(measured_position.tolist()), tuple(measured_quaternion.tolist()))
 
     def brake(self) -> None:
         """Re-targets to where the desired pose can stop under the budget: the loop's stop."""
         b = self.budget
         a = b.acceleration_mps2 / SQRT3
-        stop = self.position + self.velocity * np.abs(self.velocity) / (2 * a)
-        w = self.angular_velocity
-        turn = w * _norm(w) / (2 * b.angular_acceleration_radps2)
-        self.target = np.concatenate((stop, quat_mul(quat_from_rotvec(turn), self.quaternion)))
+        stop = [p + v * abs(v) / (2 * a) for p, v in zip(self._p, self._v)]
+        n = _norm3(*self._w)
+        turn = _qrot(*(w * n / (2 * b.angular_acceleration_radps2) for w in self._w))
+        self.target = np.array(stop + list(_qmul(turn, self._q)))
 
     @property
     def at_rest(self) -> bool:
-        return _norm(self.velocity) < 1e-6 and _norm(self.angular_velocity) < 1e-5
+        return _norm3(*self._v) < 1e-6 and _norm3(*self._w) < 1e-5
 
-    def _step_rotation(self, dt):
+    def _step_rotation(self, dt, target_q):
         b = self.budget
-        e = rotvec_between(self.quaternion, self.target[3:])
-        angle = _norm(e)
-        if angle < 1e-6 and _norm(self.angular_velocity) < 1e-3:
-            self.quaternion, self.angular_velocity = self.target[3:].copy(), np.zeros(3)
+        e = _rvbetween(self._q, target_q)
+        angle = _norm3(*e)
+        if angle < 1e-6 and _norm3(*self._w) < 1e-3:
+            self._q, self._w = target_q, (0.0, 0.0, 0.0)
             return
-        axis = e / angle if angle > 0 else e
+        axis = tuple(x / angle for x in e) if angle > 0 else e
         speed = min(b.angular_velocity_radps, math.sqrt(2 * b.angular_acceleration_radps2 * angle))
-        change = _clip_norm(axis * speed - self.angular_velocity, b.angular_acceleration_radps2 * dt)
-        self.angular_velocity = self.angular_velocity + change
-        q = quat_mul(quat_from_rotvec(self.angular_velocity * dt), self.quaternion)
-        self.quaternion = q / _norm(q)
+        change = _clip3(*(a * speed - w for a, w in zip(axis, self._w)),
+                        b.angular_acceleration_radps2 * dt)
+        self._w = tuple(w + c for w, c in zip(self._w, change))
+        self._q = _qunit(_qmul(_qrot(*(w * dt for w in self._w)), self._q))
 
     def _leash(self, position, quaternion):
         b = self.budget
-        self.position = position + _clip_norm(self.position - position, b.leash_m)
-        e = rotvec_between(quaternion, self.quaternion)
-        if _norm(e) > b.leash_rad:
-            q = quat_mul(quat_from_rotvec(_clip_norm(e, b.leash_rad)), quaternion)
-            self.quaternion = q / _norm(q)
+        off = _clip3(*(p - m for p, m in zip(self._p, position)), b.leash_m)
+        self._p = tuple(m + o for m, o in zip(position, off))
+        e = _rvbetween(quaternion, self._q)
+        if _norm3(*e) > b.leash_rad:
+            self._q = _qunit(_qmul(_qrot(*_clip3(*e, b.leash_rad)), quaternion))
 
 
 class JointOtg:
@@ -196,24 +226,38 @@ class ArmKinematics:
 
 
 class KinematicsReader:
-    """Reads `ArmKinematics` of the site `site_id` and the arm `dofs`, into reused buffers."""
+    """Reads `ArmKinematics` of the site `site_id` and the arm `dofs` of `data`, into reused
+    buffers. `data`'s arrays are bound once: each attribute access of an MjData array builds a
+    new numpy view, microseconds at 1 kHz."""
 
-    def __init__(self, model, site_id, qadr, dofs):
-        self.model, self.site_id, self.qadr, self.dofs = model, site_id, qadr, dofs
+    def __init__(self, model, data, site_id, qadr, dofs):
+        self.model, self.data, self.site_id = model, data, site_id
         self._jacp, self._jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
         self._wxyz = np.zeros(4)
+        self._qpos, self._qvel, self._bias = data.qpos, data.qvel, data.qfrc_bias
+        self._xpos, self._xmat = data.site_xpos[site_id], data.site_xmat[site_id]
+        self._q, self._v = _index(qadr), _index(dofs)
 
-    def read(self, data) -> ArmKinematics:
-        sid, dofs = self.site_id, self.dofs
-        mujoco.mj_jacSite(self.model, data, self._jacp, self._jacr, sid)
-        mujoco.mju_mat2Quat(self._wxyz, data.site_xmat[sid])
-        w, x, y, z = self._wxyz
+    def read(self) -> ArmKinematics:
+        v = self._v
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site_id)
+        mujoco.mju_mat2Quat(self._wxyz, self._xmat)
+        w, x, y, z = self._wxyz.tolist()
         quaternion = np.array((-x, -y, -z, -w) if w < 0 else (x, y, z, w))
-        jacobian = np.concatenate((self._jacp[:, dofs], self._jacr[:, dofs]))
         return ArmKinematics(
-            q=data.qpos[self.qadr], dq=data.qvel[dofs], position=data.site_xpos[sid].copy(),
-            rotation=data.site_xmat[sid].reshape(3, 3).copy(), quaternion=quaternion,
-            jacobian=jacobian, bias=data.qfrc_bias[dofs])
+            q=self._qpos[self._q].copy(), dq=self._qvel[v].copy(), position=self._xpos.copy(),
+            rotation=self._xmat.reshape(3, 3).copy(), quaternion=quaternion,
+            jacobian=np.concatenate((self._jacp[:, v], self._jacr[:, v])),
+            bias=self._bias[v].copy())
+
+
+def _index(indices):
+    """A slice where `indices` run contiguously (the arm's come first in the model: scene.py),
+    else the index array."""
+    first = int(indices[0])
+    if list(indices) == list(range(first, first + len(indices))):
+        return slice(first, first + len(indices))
+    return np.asarray(indices)
 
 
 _DAMPING_6 = 1e-4 * np.eye(6)
@@ -225,17 +269,23 @@ def cartesian_torque(k: ArmKinematics, otg: CartesianOtg, q_null, gains: Impedan
     toward `q_null`, gravity and Coriolis compensated."""
     kt, kr = gains.translational_n_per_m, gains.rotational_nm_per_rad
     dt, dr = (2 * gains.damping_scale * math.sqrt(x) for x in (kt, kr))
-    twist = k.jacobian @ k.dq
-    e_rot = rotvec_between(k.quaternion, otg.quaternion)
-    force = np.concatenate((
-        kt * (otg.position - k.position) + dt * (otg.velocity - twist[:3]),
-        kr * e_rot + dr * (otg.angular_velocity - twist[3:])))
-    tau = k.jacobian.T @ force
-    kn = gains.nullspace_nm_per_rad
     j = k.jacobian
+    twist = (j @ k.dq).tolist()
+    e_rot = _rvbetween(k.quaternion.tolist(), otg._q)
+    position = k.position.tolist()
+    force = np.array(
+        [kt * (otg._p[i] - position[i]) + dt * (otg._v[i] - twist[i]) for i in range(3)]
+        + [kr * e_rot[i] + dr * (otg._w[i] - twist[3 + i]) for i in range(3)])
+    tau = j.T @ force
+    kn = gains.nullspace_nm_per_rad
     tau0 = kn * (q_null - k.q) - 2 * math.sqrt(kn) * k.dq
-    # (I - J^T J^T+) tau0, with a damped J^T+ = (J J^T + lambda I)^-1 J.
-    tau += tau0 - j.T @ np.linalg.solve(j @ j.T + _DAMPING_6, j @ tau0)
+    # (I - J^T J^T+) tau0, with a damped J^T+ = (J J^T + lambda I)^-1 J. J J^T + lambda I is
+    # symmetric positive definite: MuJoCo's Cholesky solves it without numpy.linalg's overhead.
+    a = j @ j.T + _DAMPING_6
+    mujoco.mju_cholFactor(a, 0.0)
+    y = np.empty(6)
+    mujoco.mju_cholSolve(y, a, j @ tau0)
+    tau += tau0 - j.T @ y
     return tau + k.bias
 
 

@@ -72,7 +72,7 @@ class GripperModel:
         """(per-finger position setpoint m, per-finger force limit N) for this step."""
         self.width_m = width_m
         delta = self.goal_m - self.setpoint_m
-        self.setpoint_m += float(np.clip(delta, -SPEED_MPS * dt, SPEED_MPS * dt))
+        self.setpoint_m += min(max(delta, -SPEED_MPS * dt), SPEED_MPS * dt)
         if self.moving:
             ramped = abs(self.goal_m - self.setpoint_m) < 1e-9
             blocked = abs(self.setpoint_m - width_m) > 0.002

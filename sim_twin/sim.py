@@ -56,9 +56,13 @@ class TwinSim:
         self._qadr = np.array([model.joint(j).qposadr[0] for j in ARM_JOINTS])
         self._fingers_q = np.array([model.joint(j).qposadr[0] for j in FINGER_JOINTS])
         self._fingers_v = np.array([model.joint(j).dofadr[0] for j in FINGER_JOINTS])
-        self._reader = control.KinematicsReader(model, self._site, self._qadr, self._dofs)
+        self._reader = control.KinematicsReader(model, self.data, self._site, self._qadr,
+                                                 self._dofs)
         self._motors = np.array([model.actuator(f"m{i}").id for i in range(1, 8)])
         self._finger_act = np.array([model.actuator(f"finger{i}").id for i in (1, 2)])
+        # The 1 kHz path's views, bound once (each MjData/MjModel attribute access builds one).
+        self._ctrl, self._forcerange = self.data.ctrl, model.actuator_forcerange
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel
         self._objects = {n: (model.joint(n).qposadr[0], model.joint(n).dofadr[0]) for n in OBJECTS}
         self.gripper = GripperModel()
         self._visuals = _Visuals(model)
@@ -95,7 +99,7 @@ class TwinSim:
     # -- sessions (called by the node) -----------------------------------------------------
 
     def _kin(self) -> control.ArmKinematics:
-        return self._reader.read(self.data)
+        return self._reader.read()
 
     def _hold(self) -> None:
         """No session: the arm holds where it is (the robot's brakes and idle controller)."""
@@ -172,7 +176,6 @@ class TwinSim:
                 mujoco.mj_step2(self.model, self.data)
 
     def _control(self) -> None:
-        m, d = self.model, self.data
         k = self._kin()
         if self.mode == "cartesian":
             self._otg.step(self.dt_s, k.position, k.quaternion)
@@ -180,11 +183,11 @@ class TwinSim:
         else:
             self._joint_otg.step(self.dt_s)
             tau = control.joint_torque(k, self._joint_otg.q, self.gains)
-        d.ctrl[self._motors] = np.clip(tau, -TORQUE_LIMITS_NM, TORQUE_LIMITS_NM)
-        width = float(np.sum(d.qpos[self._fingers_q]))
-        setpoint, force = self.gripper.step(self.dt_s, width, float(np.sum(d.qvel[self._fingers_v])))
-        d.ctrl[self._finger_act] = setpoint
-        m.actuator_forcerange[self._finger_act] = (-force, force)
+        self._ctrl[self._motors] = np.minimum(np.maximum(tau, -TORQUE_LIMITS_NM), TORQUE_LIMITS_NM)
+        (q1, q2), (v1, v2) = self._qpos[self._fingers_q].tolist(), self._qvel[self._fingers_v].tolist()
+        setpoint, force = self.gripper.step(self.dt_s, q1 + q2, v1 + v2)
+        self._ctrl[self._finger_act] = setpoint
+        self._forcerange[self._finger_act] = (-force, force)
 
     # -- readings --------------------------------------------------------------------------
 
