@@ -33,6 +33,7 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
     assert a.safety.max_action_ttl_s == 1.2 and a.safety.stop_after_s == 1.6
     assert a.policy.action_ttl_s == 1.2 and a.policy.kind == "reasoner" and a.policy.mode == "ecot"
     assert a.episodes.count == 2 and a.twin.task == "twin-object/cube_bowl"
+    assert a.camera.depth is False  # the twin policy reads color; depth would cost it CPU
     assert a.episodes.max_steps == 150 and a.episodes.max_duration_s == 300.0
     long = load_config(write_job_config(Job("ecot", "twin-long", "twin-long/x", 1, 0), s,
                                         tmp_path / "long"))

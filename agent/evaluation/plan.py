@@ -52,6 +52,9 @@ class EvalSettings:
     stop_after_s: float = 1.9       # safety.stop_after_s (franka-node's own stop is 2 s)
     rate_hz: float = 5.0
     logger: bool = True             # record MCAP like a real run
+    # The twin's depth stream (camera.depth). The twin policy reads color only; depth at 15 fps
+    # costs the twin's renderer, the bus and the logger's compression CPU the policy would use.
+    camera_depth: bool = False
     base_config: str = str(ROOT / "configs" / "sim.yaml")
 
 
@@ -151,6 +154,7 @@ def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
     cfg["bus"]["anchor"] = f"tcp/127.0.0.1:{free_port()}"
     cfg["arm"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
     cfg["twin"].update(task=job.task, seed=job.seed)
+    cfg.setdefault("camera", {})["depth"] = s.camera_depth
     cfg["policy"] = dict(cfg.get("policy", {}), kind="reasoner", mode=job.mode, model=model,
                          engine=s.engine, rate_hz=s.rate_hz, action_ttl_s=s.action_ttl_s)
     cfg.setdefault("safety", {}).update(max_action_ttl_s=s.action_ttl_s,
