@@ -186,11 +186,14 @@ class Safety:
         if not self.ladder.armed:
             self.event_counts["ignored"] = self.event_counts.get("ignored", 0) + 1
             return None
+        age_s, ttl = (now_ns - stamp) / 1e9, a.ttl_s
+        ttl_ok = isinstance(ttl, (int, float)) and np.isfinite(ttl) and ttl > 0
         if stamp < self.ladder.armed_at_ns:
             ev("ignored", "captured before the arm was armed", "ladder")
+            if ttl_ok and 0 <= age_s <= min(float(ttl), self.limits.max_action_ttl_s):
+                self.ladder.heard(now_ns)  # on time: the policy is alive, the arm holds
             return None
-        age_s, ttl = (now_ns - stamp) / 1e9, a.ttl_s
-        if not (isinstance(ttl, (int, float)) and np.isfinite(ttl) and ttl > 0):
+        if not ttl_ok:
             ev("rejected", f"ttl_s {ttl!r} is not a positive number", "ttl")
             self._queue(self.ladder.hold("rejected action"))
             return None

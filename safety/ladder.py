@@ -87,6 +87,16 @@ class SafetyLadder:
         if self.armed and self._valid_at_ns is not None:
             self._valid_at_ns = max(self._valid_at_ns, now_ns)
 
+    def heard(self, now_ns: int) -> None:
+        """An on-time action that may not move the arm, because it was captured before the arm
+        was armed: the policy is not silent. Counts only until the first action is applied, and
+        such actions stop coming within their TTL of the arm, so the disarm for silence comes
+        at most one TTL later; the arm holds meanwhile. Without it, a policy slower than
+        `stop_after_s` / 2 is disarmed after every arm: its step in flight is ignored, and the
+        next one lands after the silence limit."""
+        if self.state == ARMED and self._valid_at_ns is not None:
+            self._valid_at_ns = max(self._valid_at_ns, now_ns)
+
     def applied(self, now_ns: int, stamp_ns: int, ttl_s: float) -> list[SafetyDecisionEvent]:
         """A valid, fresh action was applied: move until it is `ttl_s` old."""
         assert self.armed, "apply actions only while armed"

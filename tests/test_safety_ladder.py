@@ -64,6 +64,30 @@ def test_actions_captured_before_arming_are_ignored():
     assert d.kind == "hold" and "ignored" in kinds(d)
 
 
+def test_an_on_time_action_from_before_the_arm_counts_as_the_policy_alive():
+    """A slow policy's step in flight when the arm is armed is ignored (captured before the
+    arm); it is not silence. The arm holds, the next action moves it, and the disarm for
+    silence comes at most one TTL later than without it."""
+    s = armed_safety(1000)  # armed at 1000 ms; stop_after_s 1.0, TTL 0.5 s
+    d = s.tick(1400 * MS, HOME, OK, act(1, 990))  # 0.41 s old, captured before the arm
+    assert d.kind == "hold" and "ignored" in kinds(d)
+    assert s.tick(2300 * MS, HOME, OK).kind == "hold"  # 1.3 s after arming, still armed
+    assert s.tick(2350 * MS, HOME, OK, act(2, 1900)).kind == "move"
+    s = armed_safety(1000)
+    s.tick(1400 * MS, HOME, OK, act(1, 990))
+    assert s.tick(2401 * MS, HOME, OK).kind == "stop"  # silent since: disarmed
+
+
+def test_a_stale_or_moved_pre_arm_action_does_not_count_as_alive():
+    s = armed_safety(1000)
+    s.tick(1400 * MS, HOME, OK, act(1, 800))  # 0.6 s old: stale, captured before the arm
+    assert s.tick(2001 * MS, HOME, OK).kind == "stop"
+    s = armed_safety(1000)
+    s.tick(1100 * MS, HOME, OK, act(1, 1050))  # applied: moving
+    s.tick(1200 * MS, HOME, OK, act(2, 999))  # older than the last stamp: not even seen
+    assert s.tick(2101 * MS, HOME, OK).kind == "stop"
+
+
 def test_late_action_is_not_applied():
     s = armed_safety(1000)
     d = s.tick(1700 * MS, HOME, OK, act(1, 1100))  # 0.6 s old, TTL 0.5 s

@@ -146,9 +146,12 @@ class SafetyMachine(RuleBasedStateMachine):
         if d.kind == "move":
             stamp, _ = self.applied
             assert self.now - stamp <= TTL_S * 1e9, "moving on a stale action"
-        if d.armed:
-            since = max(self.armed_at, self.applied[1] if self.applied else 0)
-            assert self.now - since <= LIM.stop_after_s * 1e9
+        if d.armed:  # silence disarms; before the first applied action, an on-time action
+            # captured before the arm shows the policy alive, so the bound grows by one TTL
+            fresh = not self.applied or self.applied[1] < self.armed_at
+            since = self.armed_at if fresh else self.applied[1]
+            grace_s = min(TTL_S, LIM.max_action_ttl_s) if fresh else 0.0
+            assert self.now - since <= (LIM.stop_after_s + grace_s) * 1e9
         if d.target is not None:
             p = d.target.position_m
             assert np.all(np.isfinite(p)) and np.all(np.isfinite(d.target.quat_xyzw))
