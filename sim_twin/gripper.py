@@ -6,8 +6,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 MAX_WIDTH_M = 0.08
 SPEED_MPS = 0.1  # franka-node's gripper_speed
 MOVE_FORCE_N = 35.0  # per finger, for a width move

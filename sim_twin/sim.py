@@ -184,7 +184,8 @@ class TwinSim:
             self._joint_otg.step(self.dt_s)
             tau = control.joint_torque(k, self._joint_otg.q, self.gains)
         self._ctrl[self._motors] = np.minimum(np.maximum(tau, -TORQUE_LIMITS_NM), TORQUE_LIMITS_NM)
-        (q1, q2), (v1, v2) = self._qpos[self._fingers_q].tolist(), self._qvel[self._fingers_v].tolist()
+        q1, q2 = self._qpos[self._fingers_q].tolist()
+        v1, v2 = self._qvel[self._fingers_v].tolist()
         setpoint, force = self.gripper.step(self.dt_s, q1 + q2, v1 + v2)
         self._ctrl[self._finger_act] = setpoint
         self._forcerange[self._finger_act] = (-force, force)
