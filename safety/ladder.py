@@ -8,6 +8,9 @@ disarmed):
     stop_after_s, a fault, disarm()--> disarmed          any --estop()--> estop (latched)
     estop --arm(confirmed)--> armed           (disarm() leaves a latched estop latched)
 
+Silence is time without a valid action; in `armed`, before the first one is applied, an on-time
+action captured before the arm (never applied) also ends it (`heard`).
+
 `ArmMonitor` turns franka-node's state into faults (stop and disarm), holds, and warnings.
 """
 
