@@ -188,16 +188,17 @@ class Safety:
             return None
         age_s, ttl = (now_ns - stamp) / 1e9, a.ttl_s
         ttl_ok = isinstance(ttl, (int, float)) and np.isfinite(ttl) and ttl > 0
+        if ttl_ok:
+            ttl = min(float(ttl), self.limits.max_action_ttl_s)
         if stamp < self.ladder.armed_at_ns:
             ev("ignored", "captured before the arm was armed", "ladder")
-            if ttl_ok and 0 <= age_s <= min(float(ttl), self.limits.max_action_ttl_s):
+            if ttl_ok and 0 <= age_s <= ttl:
                 self.ladder.heard(now_ns)  # on time: the policy is alive, the arm holds
             return None
         if not ttl_ok:
             ev("rejected", f"ttl_s {ttl!r} is not a positive number", "ttl")
             self._queue(self.ladder.hold("rejected action"))
             return None
-        ttl = min(float(ttl), self.limits.max_action_ttl_s)
         if age_s < -0.001:
             ev("rejected", f"stamped {-age_s:.3f} s in the future", "ttl")
             self._queue(self.ladder.hold("rejected action"))
