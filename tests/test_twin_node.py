@@ -142,9 +142,12 @@ def test_raw_targets_that_outrun_the_budget_sit_in_lead_refusal(twin):
         state = enable_raw(arm)
         start, refused = np.array(state.target), state.refused
         seq = 20_000
-        for i in range(1, 76):  # 5 mm per message at 50 Hz: 0.25 m/s, past the 0.173 m/s budget
+        # 5 mm per message at 50 Hz: 0.25 m/s, past the 0.173 m/s budget, for 0.8 s: the lead
+        # passes 0.05 m however closely the arm tracks (0.12 m in 0.48 s did not, once the
+        # twin kept real time on a slow host: 5 refusals)
+        for i in range(1, 76):
             seq += 1
-            send(arm, seq, start + [0.0, 0.0, min(0.005 * i, 0.12), 0, 0, 0, 0])
+            send(arm, seq, start + [0.0, 0.0, min(0.005 * i, 0.2), 0, 0, 0, 0])
             time.sleep(0.02)
         state = arm.state()
         assert state.refused - refused > 5  # lead refusals, not step ones: each step is 5 mm
