@@ -117,7 +117,7 @@ def _approach1(distance: float, velocity: float, v_max: float, a_max: float, dt:
 
 class CartesianOtg:
     """The desired pose (xyz m, quaternion xyzw) walking toward `target` under the budget.
-    Its state lives in floats between steps; the array properties are copies for readers."""
+    Its state lives in float tuples (`_p`, `_q`, `_v`, `_w`), read by `cartesian_torque`."""
 
     def __init__(self, pose, budget: Budget):
         self.budget = budget
@@ -125,11 +125,6 @@ class CartesianOtg:
         self._q = tuple(float(x) for x in pose[3:])
         self._v, self._w = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
         self.target = np.array(pose, dtype=float)
-
-    position = property(lambda self: np.array(self._p))
-    quaternion = property(lambda self: np.array(self._q))
-    velocity = property(lambda self: np.array(self._v))
-    angular_velocity = property(lambda self: np.array(self._w))
 
     def step(self, dt, measured_position, measured_quaternion):
         b = self.budget
