@@ -120,6 +120,12 @@ def test_summary_and_report(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["modes"]["fast"]["success_rate"] == 1.0
 
 
+def test_the_host_speed_figure_grows_with_the_work():
+    from agent.evaluation.report import python_loop_ms
+    small, large = python_loop_ms(20_000, 3), python_loop_ms(400_000, 3)
+    assert 0 < small < large
+
+
 def test_ablation_scheduler_refresh_pattern(tmp_path):
     pytest.importorskip("torch")
     from agent.reasoner.schedulers.periodic import PERIODIC as ABLATION_SCHEDULERS
@@ -174,6 +180,7 @@ def test_one_episode_through_the_full_agent(tmp_path):
     assert m["success_rate"] is not None and m["latency_ms"]["n"] >= 1
     assert summary["faithfulness"]["ecot"]["n"] == 1
     assert (tmp_path / "report" / "REPORT.md").exists()
+    assert summary["settings"]["python_loop_ms"] > 0
     assert "max_action_ttl_s 1.5 s (default 0.5)" in out.stderr
     # The budget is in policy steps: the episode ends at its 6th action, not at the wall cap.
     (result,) = (tmp_path / "report" / "jobs").glob("*/result.json")

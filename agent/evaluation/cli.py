@@ -61,7 +61,7 @@ def run(args) -> int:
     from .ablation import ABLATION_ROWS
     from .jobs import run_jobs
     from .plan import estimate_s, list_tasks, make_jobs, reuse_results, split_reused
-    from .report import machine, summarize, write_report
+    from .report import machine, python_loop_ms, summarize, write_report
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else \
         (lambda *a: print(*a, flush=True))
     s = EvalSettings(checkpoint=args.checkpoint, engine=args.engine, episodes=args.episodes,
@@ -106,6 +106,7 @@ def run(args) -> int:
     report_dir = Path(args.report) if args.report else None
     work = Path(args.work_dir) if args.work_dir else (
         report_dir / "jobs" if report_dir else Path(tempfile.mkdtemp(prefix="ecot-eval-")))
+    host_ms = python_loop_ms()  # before the episodes load the host
     t0 = time.monotonic()
     results = run_jobs(jobs, s, work, args.parallel, log=say)
     results += reuse_results(results, reused)
@@ -126,7 +127,7 @@ def run(args) -> int:
     settings = {**asdict(s), "suites": suites, "ood": args.ood, "modes": modes,
                 "ablation_suite": args.ablation_suite if args.ablation else None,
                 "parallel": args.parallel, "wall_s": round(time.monotonic() - t0, 1),
-                "work_dir": str(work), **machine()}
+                "work_dir": str(work), **machine(), "python_loop_ms": host_ms}
     summary["settings"] = settings
     if report_dir:
         path = write_report(report_dir, summary, settings)

@@ -145,7 +145,8 @@ def write_report(out_dir: Path, summary: dict, settings: dict) -> Path:
         parts += ["## Table 1 (the paper's LIBERO table, for the twin)\n",
                   table1_md(summary["modes"], bool(settings.get("ood"))),
                   "Latency: the reasoning worker's time per control step (frame in → action out), "
-                  "every step of every episode.\n", "![table 1](table1.png)\n"]
+                  "every step of every episode. On a CPU host it scales with the host's speed "
+                  "(the settings' `python_loop_ms`: a fixed Python loop, lower is faster).\n", "![table 1](table1.png)\n"]
     if "ablation" in summary:
         parts += ["## Table 4: update frequency of high/low-level reasoning "
                   f"({settings.get('ablation_suite')})\n",
@@ -167,3 +168,17 @@ def write_report(out_dir: Path, summary: dict, settings: dict) -> Path:
 
 def machine() -> dict:
     return {"cpus": os.cpu_count(), "load_average_1m": round(os.getloadavg()[0], 2)}
+
+
+def python_loop_ms(iterations: int = 1_000_000, repeats: int = 3) -> float:
+    """The host's speed, for comparing reports across machines and days: the best of `repeats`
+    timings of a fixed pure-Python loop, in ms. The agent's per-step latencies on a CPU host
+    scale with it (docs/training.md, session 33: a host 2.5x slower than another's, the same
+    code and checkpoint, gave 2.3-2.7x the latencies)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0, total = time.perf_counter(), 0
+        for i in range(iterations):
+            total += i
+        best = min(best, time.perf_counter() - t0)
+    return round(1000 * best, 1)
