@@ -103,16 +103,21 @@ DQ_MAX_RADPS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
 DDQ_MAX_RADPS2 = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 
 
-def _approach(distance, velocity, v_max, a_max, dt):
-    """Velocity after one step of a time-optimal approach to `distance` away (elementwise)."""
-    goal = np.sign(distance) * np.minimum(v_max, np.sqrt(2.0 * a_max * np.abs(distance)))
-    return velocity + np.clip(goal - velocity, -a_max * dt, a_max * dt)
-
-
-def _approach1(distance: float, velocity: float, v_max: float, a_max: float, dt: float) -> float:
-    """`_approach` for one axis, in floats."""
+def _approach(distance: float, velocity: float, v_max: float, a_max: float, dt: float) -> float:
+    """Velocity after one step of a time-optimal approach to `distance` away, on one axis."""
     goal = math.copysign(min(v_max, math.sqrt(2.0 * a_max * abs(distance))), distance)
     return velocity + min(max(goal - velocity, -a_max * dt), a_max * dt)
+
+
+def _axis_step(position: float, target: float, velocity: float, v_max: float, a_max: float,
+               dt: float) -> tuple[float, float]:
+    """(position, velocity) after one step on one axis: `_approach`, then a snap onto the
+    target once it is within the step and the velocity is within two steps' braking."""
+    d = target - position
+    velocity = _approach(d, velocity, v_max, a_max, dt)
+    if abs(d) <= abs(velocity) * dt + 1e-7 and abs(velocity) <= a_max * dt * 2:
+        return target, 0.0
+    return position + velocity * dt, velocity
 
 
 class CartesianOtg:
@@ -129,19 +134,10 @@ class CartesianOtg:
     def step(self, dt, measured_position, measured_quaternion):
         b = self.budget
         v_max, a_max = b.velocity_mps / SQRT3, b.acceleration_mps2 / SQRT3
-        slow_below = a_max * dt * 2
         t = self.target.tolist()
-        p, v = [], []
-        for i in range(3):
-            d = t[i] - self._p[i]
-            vi = _approach1(d, self._v[i], v_max, a_max, dt)
-            if abs(d) <= abs(vi) * dt + 1e-7 and abs(vi) <= slow_below:
-                p.append(t[i])
-                v.append(0.0)
-            else:
-                p.append(self._p[i] + vi * dt)
-                v.append(vi)
-        self._p, self._v = tuple(p), tuple(v)
+        p, v = zip(*(_axis_step(self._p[i], t[i], self._v[i], v_max, a_max, dt)
+                     for i in range(3)))
+        self._p, self._v = p, v
         self._step_rotation(dt, tuple(t[3:]))
         self._leash(tuple(measured_position.tolist()), tuple(measured_quaternion.tolist()))
 
@@ -199,13 +195,12 @@ class JointOtg:
         return float(np.max(np.abs(self.velocity))) < 1e-6
 
     def step(self, dt):
-        d = self.target - self.q
-        self.velocity = _approach(d, self.velocity, DQ_MAX_RADPS * self.fraction,
-                                  DDQ_MAX_RADPS2 * self.fraction, dt)
-        snap = (np.abs(d) <= np.abs(self.velocity) * dt + 1e-7) & (
-            np.abs(self.velocity) <= DDQ_MAX_RADPS2 * self.fraction * dt * 2)
-        self.q = np.where(snap, self.target, self.q + self.velocity * dt)
-        self.velocity = np.where(snap, 0.0, self.velocity)
+        f = self.fraction
+        q, velocity = zip(*(_axis_step(qi, ti, vi, v_max * f, a_max * f, dt)
+                            for qi, ti, vi, v_max, a_max in zip(
+                                self.q.tolist(), self.target.tolist(), self.velocity.tolist(),
+                                DQ_MAX_RADPS.tolist(), DDQ_MAX_RADPS2.tolist())))
+        self.q, self.velocity = np.array(q), np.array(velocity)
 
 
 @dataclass
