@@ -122,7 +122,7 @@ def _axis_step(position: float, target: float, velocity: float, v_max: float, a_
 
 class CartesianOtg:
     """The desired pose (xyz m, quaternion xyzw) walking toward `target` under the budget.
-    Its state lives in float tuples (`_p`, `_q`, `_v`, `_w`), read by `cartesian_torque`."""
+    Its state lives in float tuples, read by `cartesian_torque` through the properties below."""
 
     def __init__(self, pose, budget: Budget):
         self.budget = budget
@@ -130,6 +130,22 @@ class CartesianOtg:
         self._q = tuple(float(x) for x in pose[3:])
         self._v, self._w = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
         self.target = np.array(pose, dtype=float)
+
+    @property
+    def position_m(self) -> tuple[float, float, float]:
+        return self._p
+
+    @property
+    def quaternion_xyzw(self) -> tuple[float, float, float, float]:
+        return self._q
+
+    @property
+    def velocity_mps(self) -> tuple[float, float, float]:
+        return self._v
+
+    @property
+    def angular_velocity_radps(self) -> tuple[float, float, float]:
+        return self._w
 
     def step(self, dt, measured_position, measured_quaternion):
         b = self.budget
@@ -261,11 +277,12 @@ def cartesian_torque(k: ArmKinematics, otg: CartesianOtg, q_null, gains: Impedan
     dt, dr = (2 * gains.damping_scale * math.sqrt(x) for x in (kt, kr))
     j = k.jacobian
     twist = (j @ k.dq).tolist()
-    e_rot = _rvbetween(k.quaternion.tolist(), otg._q)
+    p, v, w = otg.position_m, otg.velocity_mps, otg.angular_velocity_radps
+    e_rot = _rvbetween(k.quaternion.tolist(), otg.quaternion_xyzw)
     position = k.position.tolist()
     force = np.array(
-        [kt * (otg._p[i] - position[i]) + dt * (otg._v[i] - twist[i]) for i in range(3)]
-        + [kr * e_rot[i] + dr * (otg._w[i] - twist[3 + i]) for i in range(3)])
+        [kt * (p[i] - position[i]) + dt * (v[i] - twist[i]) for i in range(3)]
+        + [kr * e_rot[i] + dr * (w[i] - twist[3 + i]) for i in range(3)])
     tau = j.T @ force
     kn = gains.nullspace_nm_per_rad
     tau0 = kn * (q_null - k.q) - 2 * math.sqrt(kn) * k.dq
