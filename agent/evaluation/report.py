@@ -146,7 +146,8 @@ def write_report(out_dir: Path, summary: dict, settings: dict) -> Path:
                   table1_md(summary["modes"], bool(settings.get("ood"))),
                   "Latency: the reasoning worker's time per control step (frame in → action out), "
                   "every step of every episode. On a CPU host it scales with the host's speed "
-                  "(the settings' `python_loop_ms`: a fixed Python loop, lower is faster).\n", "![table 1](table1.png)\n"]
+                  "(the settings' `python_loop_ms`: a fixed Python loop, lower is faster).\n",
+                  "![table 1](table1.png)\n"]
     if "ablation" in summary:
         parts += ["## Table 4: update frequency of high/low-level reasoning "
                   f"({settings.get('ablation_suite')})\n",
