@@ -24,6 +24,14 @@ DOWN_XYZW = np.array([1.0, 0.0, 0.0, 0.0])
 # Expert.sync: an arm over the object within this (horizontally), below the hover point, goes
 # straight down rather than back up to the hover point.
 SYNC_DESCEND_XY_M = 0.012
+# ... and an arm well under the hover point (by SYNC_LOW_M or more) goes on down from within
+# SYNC_LOW_XY_M of the object, on the descent's line to it, as the expert recovers from a push
+# in its own descent (`rollout.WideDescentParams`). With 1.2 cm alone, a policy's hand low down
+# 2-5 cm off was labelled "back up" while the demonstrations' pushed descents in the same place
+# say "down to it": the relation head cannot learn which history it is in (docs/training.md,
+# session 34).
+SYNC_LOW_M = 0.03
+SYNC_LOW_XY_M = 0.05
 PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "done")
 
 
@@ -138,8 +146,7 @@ class Expert:
         if self.phase in ("lift", "carry", "lower"):  # dropped, or never held
             self.attempts += 1
             self._advance("approach")
-        if (self.phase == "approach" and ee[2] < obj[2] + self.params.hover_m
-                and np.linalg.norm(ee[:2] - obj[:2]) < SYNC_DESCEND_XY_M):
+        if self.phase == "approach" and _descends_from(ee[:3] - obj[:3], self.params.hover_m):
             self._advance("descend")  # already over it, below the hover point: go down
 
     def act(self, state: TwinState) -> np.ndarray:
@@ -264,6 +271,16 @@ class _Target:
             under = self.info.get("half_height_m", {}).get(self.place_body, 0.02)
             return base + under + hh + p.stack_above_m
         return base + 0.005 + hh + p.release_above_m
+
+
+def _descends_from(offset_m, hover_m: float) -> bool:
+    """Whether an arm at this offset from the object (TCP minus object centre, m), found in the
+    approach, is already over it (see SYNC_LOW_M)."""
+    below_m = hover_m - float(offset_m[2])
+    if below_m <= 0:
+        return False
+    reach_m = SYNC_LOW_XY_M if below_m >= SYNC_LOW_M else SYNC_DESCEND_XY_M
+    return float(np.linalg.norm(offset_m[:2])) < reach_m
 
 
 def stages_of(info: dict) -> list[tuple[str, str, str]]:

@@ -181,6 +181,23 @@ def test_sync_reads_drops_and_placements_from_the_state(model):
     assert legacy.phase == "carry"  # states without the keys: left alone
 
 
+@pytest.mark.parametrize("side_m,under_hover_m,phase", [
+    (0.008, 0.01, "descend"),  # just under the hover point, over it: down
+    (0.03, 0.01, "approach"),  # just under it, 3 cm off: back up to the hover point
+    (0.03, 0.05, "descend"),  # well under it, 3 cm off: on down to it, as a pushed descent
+    (0.07, 0.05, "approach"),  # well under it, 7 cm off: back up
+    (0.008, -0.02, "approach")])  # above the hover point: the approach goes on
+def test_sync_reads_an_arm_under_the_hover_point_near_the_object_as_descending(
+        model, side_m, under_hover_m, phase):
+    sim = TwinSim(model, TASKS["pick_place_cube"], 3)
+    state = twin_state(sim)
+    expert = Expert()
+    obj = np.asarray(state.objects[state.info["object"]][:3], float)
+    tcp = obj + [0.0, side_m, expert.params.hover_m - under_hover_m]
+    expert.sync(replace(state, ee_pose=tuple(np.r_[tcp, state.ee_pose[3:]])))
+    assert expert.phase == phase
+
+
 def test_sync_lifts_rather_than_carries_in_a_lift_stage(model):
     """A lift stage has no place to carry to: held up high it stays in `lift` (which ends the
     stage) and its action is finite."""
