@@ -32,6 +32,12 @@ SYNC_DESCEND_XY_M = 0.012
 # session 34).
 SYNC_LOW_M = 0.03
 SYNC_LOW_XY_M = 0.05
+# Expert.sync: a retreat from a placed object is over once the arm is this far (horizontally)
+# from the retreat point; the next stage starts. The expert's own retreat goes straight up; a
+# policy's goes on to the next object at its own height, and a retreat that waited for the
+# retreat point labelled every later step "released, backing away" (docs/training.md,
+# session 36).
+SYNC_RETREAT_LEFT_M = 0.05
 PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "done")
 
 
@@ -134,6 +140,10 @@ class Expert:
                 return
             self.stage = first_open  # an earlier stage undone: start it again
             self._advance("approach")
+        if (self.phase == "retreat" and first_open == self.stage + 1 < len(stages)
+                and self._left_retreat(ee, state, stages[self.stage][2])):
+            self.stage = first_open  # placed, and the arm has moved on: the next stage
+            self._advance("approach")
         if self.phase in ("release", "retreat", "done"):
             return
         body, goal_kind, _ = stages[self.stage]
@@ -171,6 +181,15 @@ class Expert:
         near = np.linalg.norm(ee[:3] - goal) < self.params.at_m
         turned = np.linalg.norm(rotvec_between(ee[3:], down_with_yaw(self._yaw))) < self.params.at_rad
         return bool(near and turned)
+
+    def _left_retreat(self, ee, state: TwinState, place_body: str) -> bool:
+        """Whether the arm is SYNC_RETREAT_LEFT_M or more from the retreat point (over where
+        the hand opened, `_waypoint`), horizontally."""
+        place = state.objects.get(place_body) if place_body else None
+        if place is None:
+            return False
+        retreat_xy = np.asarray(place[:2], float) + self._opened_at[:2]
+        return float(np.linalg.norm(ee[:2] - retreat_xy)) >= SYNC_RETREAT_LEFT_M
 
     def _advance(self, to: str) -> None:
         self.phase, self._count = to, 0

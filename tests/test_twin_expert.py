@@ -198,6 +198,25 @@ def test_sync_reads_an_arm_under_the_hover_point_near_the_object_as_descending(
     assert expert.phase == phase
 
 
+@pytest.mark.parametrize("away_m,phase,stage", [
+    (0.0, "retreat", 0),  # over the release point, on the way up: the retreat goes on
+    (0.03, "retreat", 0),  # drifted a little: still backing away
+    (0.12, "approach", 1)])  # gone on towards the next object: the next stage
+def test_sync_ends_a_retreat_the_arm_has_left(model, away_m, phase, stage):
+    """After a placed first stage, a policy's arm that goes on to the second object without
+    the expert's climb to the retreat point is in the second stage's approach, not still
+    "released, backing away" (the retreat point is never reached)."""
+    sim = TwinSim(model, TASKS["twin-long/blue_plate_yellow_bowl"], 1)
+    state = twin_state(sim)
+    place = state.info["stages"][0][2]
+    expert = Expert()
+    expert.phase = "retreat"
+    tcp = np.asarray(state.objects[place][:3], float) + [0.0, away_m, 0.12]
+    expert.sync(replace(state, ee_pose=tuple(np.r_[tcp, state.ee_pose[3:]]),
+                        info={**state.info, "stages_done": [True, False]}))
+    assert (expert.phase, expert.stage) == (phase, stage)
+
+
 def test_sync_lifts_rather_than_carries_in_a_lift_stage(model):
     """A lift stage has no place to carry to: held up high it stays in `lift` (which ends the
     stage) and its action is finite."""
