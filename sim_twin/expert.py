@@ -188,8 +188,11 @@ class Expert:
         place = state.objects.get(place_body) if place_body else None
         if place is None:
             return False
-        retreat_xy = np.asarray(place[:2], float) + self._opened_at[:2]
-        return float(np.linalg.norm(ee[:2] - retreat_xy)) >= SYNC_RETREAT_LEFT_M
+        return float(np.linalg.norm(ee[:2] - self._retreat_xy(place))) >= SYNC_RETREAT_LEFT_M
+
+    def _retreat_xy(self, place) -> np.ndarray:
+        """Where the retreat climbs: over the point where the hand opened above `place`."""
+        return np.asarray(place[:2], float) + self._opened_at[:2]
 
     def _advance(self, to: str) -> None:
         self.phase, self._count = to, 0
@@ -260,7 +263,7 @@ class Expert:
             if self._count > p.release_steps:
                 self._advance("retreat")
             return hold, 1.0
-        retreat = np.r_[hold[:2], p.lift_z_m + 0.04]
+        retreat = np.r_[self._retreat_xy(t.place), p.lift_z_m + 0.04]
         if self._reached(ee, retreat):
             self.stage += 1
             self._advance("approach" if self.stage < n_stages else "done")
