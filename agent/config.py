@@ -143,6 +143,11 @@ class PolicyConfig:
     # CPU-only twin run: the model gets less of the cores (closed-loop ecot 753 -> 874 ms a step,
     # twin-v1, 2 cores); on a robot PC the model runs on the GPU. 0 turns it off.
     cpu_nice: int = 10
+    # Reasoner: the action's rotation. `policy`: as the policy decoded it; `hold`: replaced by
+    # the step back to the ready pose's orientation (the hand pointing down), before the safety
+    # filter; `auto`: `hold` for a position-only checkpoint (config.json "position_only": a twin
+    # policy trained on `--no-turn` demonstrations), else `policy` (agent/reasoner/orientation.py).
+    rotation: Literal["auto", "policy", "hold"] = "auto"
 
     def __post_init__(self):
         from .reasoner.schedulers import SCHEDULERS  # the explicit registry; no torch

@@ -203,6 +203,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
+                   "policy_rotation": "held" if actor.hold else "policy",
                    "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
                    "success": result.success}
                   if actor is not None else {})})
@@ -321,7 +322,7 @@ def policy_spec(args):
     if args.policy_mode not in SCHEDULERS:
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
-                      args.force_upto)
+                      args.force_upto, args.policy_rotation)
 
 
 def main(argv=None) -> int:

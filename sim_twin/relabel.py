@@ -28,12 +28,19 @@ class PolicySpec:
     # own (written from the privileged state, as the labels are), the model writes the rest
     # and the action, greedily ("": the model writes everything, through `mode`).
     force_upto: str = ""
+    # The executed rotation, as the agent's `policy.rotation` (agent/reasoner/orientation.py):
+    # `auto` holds the hand's orientation for a position-only checkpoint, as deployed.
+    rotation: str = "auto"
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
             raise ValueError(f"--expert-prob {self.expert_prob}: must be within 0..1")
         if self.stage_s <= 0:
             raise ValueError(f"--stage-s {self.stage_s}: must be positive")
+        from agent.reasoner.orientation import ROTATION_MODES
+        if self.rotation not in ROTATION_MODES:
+            raise ValueError(f"--policy-rotation {self.rotation!r}: one of "
+                             f"{', '.join(ROTATION_MODES)}")
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
@@ -60,6 +67,8 @@ class PolicyActor:
             raise ValueError("force_upto needs the oracle's trace")
         self.reasoner, self.spec, self.instruction, self.frame = reasoner, spec, instruction, frame
         self.oracle = oracle
+        from agent.reasoner.orientation import holds
+        self.hold = holds(spec.rotation, reasoner.position_only)
         self.rng = np.random.default_rng(seed + 15485863)
         self.policy_steps = 0
         self.expert_steps: list[int] = []  # the steps handed to the expert (--expert-prob)
@@ -82,6 +91,9 @@ class PolicyActor:
                                                    self._proprio(state))
             self.traces[step] = self.reasoner.policy_text(decision)
         self.policy_steps += 1
+        if self.hold:  # as the reasoning worker does, from the measured orientation
+            from agent.reasoner.orientation import held
+            delta = held(delta, state.ee_pose[3:7])
         return np.asarray(delta, float)
 
     def trace_column(self, n_steps: int) -> list[str]:

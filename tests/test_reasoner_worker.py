@@ -128,11 +128,17 @@ def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
 
 def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_path_factory):
     """A policy with proprioception acts only on frames with an arm state reported near their
-    capture (the executor's status): none while the executor is silent, then actions."""
+    capture (the executor's status): none while the executor is silent, then actions. With
+    `policy.rotation: hold` each action's rotation is the step from the reported (tilted)
+    orientation back to the ready pose's, whatever the random policy decoded."""
     from agent.bus.messages import ExecutorStatus
+    from agent.reasoner.orientation import READY_XYZW, hold_step
+    from safety.rotation import compose_rotvec
+    tilted = tuple(compose_rotvec(READY_XYZW, (0.05, -0.2, 0.0)))
     ckpt = tiny_checkpoint("twin-proprio", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
     path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
-                                          "mode": "fast", "rate_hz": 4.0, "action_ttl_s": 2.0})
+                                          "mode": "fast", "rate_hz": 4.0, "action_ttl_s": 2.0,
+                                          "rotation": "hold"})
     cfg = load_config(path)
     keys = Keys(cfg.robot, cfg.camera.name)
     actions = []
@@ -153,7 +159,7 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
                 if reporting.is_set():
                     bus.publish(keys.executor_status, ExecutorStatus(
                         mono, wall, "holding", True, "", "ep1", 0, seq, 0, 0, 0,
-                        ee_pose=(0.45, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0), gripper_width_m=0.08))
+                        ee_pose=(0.45, 0.0, 0.2, *tilted), gripper_width_m=0.08))
 
         feeder = threading.Thread(target=feed, daemon=True)
         feeder.start()
@@ -164,6 +170,7 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
             silent = len(actions)
             reporting.set()
             wait_for(lambda: len(actions) >= silent + 3, 60)
+            fed = len(actions)  # decided while the executor reported (later: no turn, stale)
         bus.close()
     out = proc.out
     assert proc.returncode == 0, out
@@ -171,3 +178,7 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
     assert len(actions) >= 3, out
     assert "no arm state within 250 ms" in out
     assert all(len(a.delta) == 7 for a in actions)
+    assert "orientation is held (policy.rotation hold)" in out
+    step = hold_step(tilted)  # 0.206 rad of tilt: the capped step back
+    assert all(np.allclose(a.delta[3:6], step, atol=1e-9) for a in actions[:fed]), \
+        [a.delta for a in actions]

@@ -147,9 +147,12 @@ def test_a_gripper_first_run_tells_the_reasoner_its_order(tiny_data, tmp_path, c
     from agent.training.cli import run
     out = tmp_path / "g"
     assert run(_args(tiny_data, out, steps=3, stop_after=2, order="gripper-first")) == 0
-    assert json.loads((out / "export" / "config.json").read_text())["order"] == "gripper-first"
+    meta = json.loads((out / "export" / "config.json").read_text())
+    assert meta["order"] == "gripper-first"
     policy = load_policy(out / "export")
     assert policy.order == ecot.GRIPPER_FIRST_ORDER
+    # tiny_data's episodes do not say they were recorded --no-turn: the rotation is the policy's
+    assert "position_only" not in meta and not policy.position_only
     engine = make_engine("transformers", policy)
     try:
         for mode in ("ecot", "fast"):
@@ -1121,3 +1124,21 @@ def test_one_gripper_point_keeps_the_place_alone_and_the_checkpoint_says_so(tiny
     assert tok.decode(heads_ids(lay, enc)).strip().endswith("GRIPPER POSITION: [120, 90]")
     _refused(capsys, _args(tiny_data, out, steps=2, resume=True, order="gripper-first"),
              "resume with --gripper-points 1")
+
+
+def test_a_run_on_no_turn_demonstrations_exports_a_position_only_checkpoint(tiny_data, tmp_path):
+    """Every episode recorded `--no-turn` ("turn": false): the export says "position_only", and
+    the reasoner's `policy.rotation: auto` then holds the hand's orientation."""
+    from agent.reasoner.models.load import load_policy
+    from agent.reasoner.orientation import holds
+    from agent.training.cli import run
+    data = tmp_path / "no-turn"
+    shutil.copytree(tiny_data, data)
+    meta = data / "meta" / "episodes.jsonl"
+    rows = [json.loads(line) for line in meta.read_text().splitlines() if line.strip()]
+    meta.write_text("".join(json.dumps({**row, "turn": False}) + "\n" for row in rows))
+    out = tmp_path / "run"
+    assert run(_args(data, out, steps=2)) == 0
+    assert json.loads((out / "export" / "config.json").read_text())["position_only"] is True
+    policy = load_policy(out / "export")
+    assert policy.position_only and holds("auto", policy.position_only)

@@ -105,6 +105,10 @@ def add_policy_arguments(parser) -> None:
                         help="with --policy, a diagnostic: the expert's own reasoning up to and "
                              "including TAG (e.g. 'VISIBLE OBJECTS:'), the policy writes the "
                              "rest and acts")
+    parser.add_argument("--policy-rotation", default=PolicySpec.rotation,
+                        choices=("auto", "policy", "hold"),
+                        help="with --policy: the executed rotation, as the agent's "
+                             "policy.rotation (auto: held for a position-only checkpoint)")
 
 
 def _twin_module(name: str):

@@ -43,6 +43,11 @@ class Reasoner:
         """How many values of the arm's state the policy takes with each image (0: none)."""
         return self.policy.proprio_dims
 
+    @property
+    def position_only(self) -> bool:
+        """Whether the policy's rotation outputs are untrained (agent/reasoner/orientation.py)."""
+        return bool(getattr(self.policy, "position_only", False))
+
     def decide(self, rgb224: np.ndarray, instruction: str, t: int, proprio=None):
         """(delta7, decision): the un-normalised EE delta and what produced it. `proprio`: the
         arm's state, for a policy that takes it (`proprio_dims`; twin.PROPRIO_NAMES)."""

@@ -9,6 +9,9 @@ A new Instruction with `reset=True` or a new episode id clears the cached reason
 A policy that takes the arm's state (`proprio_dims`) gets the executor's reported state nearest
 the frame's capture; a frame with none within `ARM_STATE_MAX_GAP_NS` is skipped (counted), so the
 executor's TTL holds the arm until the state is back.
+With the orientation held (`policy.rotation`; a position-only checkpoint by default), each
+action's rotation is the step from the newest reported orientation back to the ready pose's
+(agent/reasoner/orientation.py); with no report within `ARM_STATE_MAX_GAP_NS`, no turn.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import time
 from ..bus.messages import Action, ExecutorStatus, Frame, Instruction, Trace, now_ns
 from ..worker import WorkerContext, run_worker
 from .frames import Latest, to_rgb224
+from .orientation import held, holds
 from .proprio import StateHistory, proprio_from
 
 log = logging.getLogger("ecot.reasoner.worker")
@@ -39,6 +43,7 @@ class PolicyLoop:
 
     def __init__(self, ctx: WorkerContext, reasoner):
         self.ctx, self.reasoner = ctx, reasoner
+        self.hold = holds(ctx.cfg.policy.rotation, reasoner.position_only)
         self.frames, self.instruction = Latest(), Latest()
         self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
         self.frame_wait_s = 1.5 / ctx.cfg.camera.fps
@@ -47,6 +52,8 @@ class PolicyLoop:
         self.action_seq = self.trace_seq = 0
         self.stale_drops = self.errors = self.no_arm_state = self.bad_arm_state = 0
         self.arm_states = StateHistory()
+        self.no_orientation = 0
+        self._orientation = None  # (t_mono_ns, quaternion xyzw): the newest reported
         self._episode, self._t, self._instr_version = None, 0, 0
         self._thread = threading.Thread(target=self._run, name="policy-infer", daemon=True)
 
@@ -60,6 +67,10 @@ class PolicyLoop:
     def on_status(self, msg: ExecutorStatus, key: str) -> None:
         """The arm's measured state, for a policy that takes it; a report without a usable pose
         (no arm connected yet) is counted and left out."""
+        if self.hold and len(msg.ee_pose) >= 7:
+            self._orientation = (msg.t_mono_ns, tuple(msg.ee_pose[3:7]))
+        if not self.reasoner.proprio_dims:
+            return
         try:
             self.arm_states.put(msg.t_mono_ns, proprio_from(msg.ee_pose[:3], msg.gripper_width_m))
         except ValueError:
@@ -128,10 +139,20 @@ class PolicyLoop:
             self._episode = instr.episode_id
         return self.instruction.peek()
 
+    def _orientation_now(self):
+        """The arm's newest reported orientation, or None (counted) if none is recent."""
+        got = self._orientation
+        if got is None or time.monotonic_ns() - got[0] > ARM_STATE_MAX_GAP_NS:
+            self.no_orientation += 1
+            return None
+        return got[1]
+
     def _infer(self, frame: Frame, instr: Instruction, proprio=None) -> None:
         t_start = time.monotonic_ns()
         rgb = to_rgb224(frame.encoding, frame.data, frame.width, frame.height)
         delta, d = self.reasoner.decide(rgb, instr.text, self._t, proprio)
+        if self.hold:
+            delta = held(delta, self._orientation_now())
         self._t += 1
         t_ready, t_ready_wall = now_ns()
         infer_ms = (t_ready - t_start) / 1e6
@@ -172,17 +193,22 @@ def body(ctx: WorkerContext) -> None:
         loop = PolicyLoop(ctx, reasoner)
         ctx.bus.subscribe(ctx.keys.camera("color"), Frame, loop.on_frame)
         ctx.bus.subscribe(ctx.keys.instruction, Instruction, loop.on_instruction)
-        if reasoner.proprio_dims:
+        if reasoner.proprio_dims or loop.hold:
             ctx.bus.subscribe(ctx.keys.executor_status, ExecutorStatus, loop.on_status)
+        if loop.hold:
+            log.info("policy: the hand's orientation is held (policy.rotation %s%s)",
+                     ctx.cfg.policy.rotation, ", a position-only checkpoint"
+                     if reasoner.position_only else "")
         loop.start()
         ctx.ready()
         while not ctx.stopping.wait(0.2):
             pass
         loop.join(timeout_s=30)
         log.info("policy: stopped (%d actions, %d stale frames skipped, %d frames dropped, "
-                 "%d errors, %d frames without an arm state, %d unusable arm states)",
+                 "%d errors, %d frames without an arm state, %d unusable arm states, %d held "
+                 "actions without a recent orientation)",
                  loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors,
-                 loop.no_arm_state, loop.bad_arm_state)
+                 loop.no_arm_state, loop.bad_arm_state, loop.no_orientation)
     finally:
         reasoner.close()
 

@@ -116,6 +116,21 @@ def load_data(spec: str, max_episodes: int | None = None, counts: list[int] | No
     return episodes, stats, weights, taken
 
 
+def position_only_data(spec: str) -> bool:
+    """Whether every episode of a `--data` spec was recorded with the hand kept pointing down
+    (`--no-turn`: meta/episodes.jsonl's "turn" false on each): a policy trained on them only
+    learns positions, and its checkpoint says so ("position_only", agent/reasoner/orientation.py).
+    False where any directory lacks the metadata."""
+    for path, _ in parse_data_spec(spec):
+        meta = Path(path) / "meta" / "episodes.jsonl"
+        if not meta.is_file():
+            return False
+        rows = [json.loads(line) for line in meta.read_text().splitlines() if line.strip()]
+        if not rows or any(row.get("turn", True) for row in rows):
+            return False
+    return True
+
+
 def episode_files(root: str | Path) -> list[Path]:
     """A recorded dataset's episode files, in index order."""
     return sorted(Path(root).glob("data/chunk-*/episode_*.parquet"))

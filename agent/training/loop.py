@@ -482,6 +482,8 @@ class Trainer:
         meta["order"] = self.cfg.order  # the reasoner writes the trace in this order (models/load.py)
         if self.cfg.gripper_points:  # and GRIPPER POSITION with this many points
             meta["gripper_points"] = self.cfg.gripper_points
+        if D.position_only_data(self.cfg.data):  # `policy.rotation: auto` holds its orientation
+            meta["position_only"] = True
         meta["training"] = {"steps": self.step, "seed": self.cfg.seed, "data": self.cfg.data,
                             "batch_size": self.cfg.batch_size, "train_steps_in_data": self.n_train_steps}
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))

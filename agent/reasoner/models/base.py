@@ -132,6 +132,9 @@ class PolicyModel:
     # The stage head (models/stage.py, with the layout heads): SUBTASK REASONING and SUBTASK
     # read off the heads' numbers and the arm's state; None: the decoder writes them.
     stage: object = None
+    # Its actions' rotation was never trained (config.json "position_only": a twin policy on
+    # `--no-turn` demonstrations); `policy.rotation: auto` then holds the orientation.
+    position_only: bool = False
 
     @property
     def bos_id(self) -> int:

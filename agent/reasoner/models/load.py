@@ -84,6 +84,12 @@ def twin_gripper_points(ckpt: str | Path) -> int:
     return int(json.loads((Path(ckpt) / "config.json").read_text()).get("gripper_points", 0))
 
 
+def twin_position_only(ckpt: str | Path) -> bool:
+    """Whether a twin checkpoint's actions are position-only (config.json's "position_only",
+    written by the trainer for `--no-turn` demonstrations): their rotation is untrained."""
+    return bool(json.loads((Path(ckpt) / "config.json").read_text()).get("position_only", False))
+
+
 def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     from .twin import TwinPolicy, preprocess
     model = TwinPolicy.load(ckpt, dtype).to(device)
@@ -123,7 +129,7 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
                        proprio_mean=model.cfg.proprio_mean,
                        read_layout=read_layout if heads is not None else None,
                        gripper_points=twin_gripper_points(ckpt), relate=relate,
-                       stage=stage)
+                       stage=stage, position_only=twin_position_only(ckpt))
 
 
 def _load_openvla(ckpt: Path, dtype, device, quantize) -> PolicyModel:
