@@ -181,6 +181,12 @@ class ExecutorConfig:
     # between ticks, so it takes a core only while it ticks. Needs root or RLIMIT_RTPRIO (the
     # systemd unit's LimitRTPRIO); refused, the executor warns once and runs unprioritised.
     realtime_priority: int = 20
+    # What an action's translation is relative to (agent/executor/core.py). `measured`: the TCP
+    # measured when it is applied. `capture`: the TCP measured at its frame's capture (what the
+    # policy saw, and what its training data's deltas mean), re-expressed from the pose measured
+    # now before the safety filter clamps it: a slow policy's step otherwise lands one step
+    # late (the arm finished the previous action in between).
+    delta_from: Literal["measured", "capture"] = "measured"
 
     def __post_init__(self):
         require(5 <= self.rate_hz <= 200, "executor.rate_hz", "must be within 5..200 Hz")

@@ -31,6 +31,10 @@ policy:
   engine: transformers
   rate_hz: 5.0
   action_ttl_s: 0.5
+  # The action's rotation: `auto` holds the hand pointing down for a position-only checkpoint
+  # (config.json "position_only": trained on --no-turn demonstrations), `policy` executes the
+  # decoded rotation, `hold` always holds (README, "position-only").
+  rotation: auto
 executor:
   rate_hz: 50.0
   arm_on_start: true   # sim only; a real arm is armed by the operator

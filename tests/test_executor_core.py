@@ -102,6 +102,57 @@ def test_action_moves_to_measured_plus_delta(ex):
     assert ex.arm.gripper[-1] is True
 
 
+def capture_executor(delta_from):
+    e = Executor(FakeArm(), Safety(SafetyLimits(), policy_period_s=0.2), delta_from=delta_from)
+    e.set_episode("e1")
+    return armed(e)
+
+
+@pytest.mark.parametrize("delta_from,goal_x", [("capture", 0.51), ("measured", 0.53)])
+def test_delta_from_capture_rebases_the_step_on_the_pose_the_policy_saw(delta_from, goal_x):
+    """The frame was captured with the arm at x 0.50; it then moved 2 cm (the previous action)
+    before this action came. From the capture's pose the goal is where the policy meant it
+    (0.50 + 1 cm), the filter clamping the step from the pose measured now (0.52 -> 0.51: back
+    1 cm); from the measured pose the 1 cm lands on top of the 2 cm."""
+    ex = capture_executor(delta_from)
+    tick(ex, 10 * MS)  # the arm at 0.50 around the capture
+    ex.arm.position = np.array([0.52, 0.0, 0.3])
+    tick(ex, 40 * MS)
+    offer(ex, act(1, 10 * MS, delta=(0.01, 0.0, 0.0, 0, 0, 0, 1.0)), 60 * MS)
+    out = tick(ex, 70 * MS)
+    np.testing.assert_allclose(ex.arm.goals[-1][0], [goal_x, 0.0, 0.3], atol=1e-9)
+    move = next(c for c in out.commands if c.kind == "move")
+    np.testing.assert_allclose(move.requested[:3], [goal_x - 0.52, 0.0, 0.0], atol=1e-9)
+    assert ex.counters["unanchored"] == 0
+
+
+def test_delta_from_capture_is_clamped_from_the_measured_pose():
+    """A rebased step is still a step from where the arm is: the filter caps it (5 cm)."""
+    ex = capture_executor("capture")
+    tick(ex, 10 * MS)
+    ex.arm.position = np.array([0.46, 0.0, 0.3])  # pushed 4 cm back since the capture
+    tick(ex, 40 * MS)
+    offer(ex, act(1, 10 * MS, delta=(0.03, 0.0, 0.0, 0, 0, 0, 1.0)), 60 * MS)
+    tick(ex, 70 * MS)
+    dx = ex.arm.goals[-1][0][0] - 0.46
+    assert 0.04 < dx <= 0.05 + 1e-9  # 7 cm asked from here, capped
+
+
+def test_delta_from_capture_without_the_capture_pose_applies_it_as_sent():
+    ex = capture_executor("capture")
+    ex.arm.position = np.array([0.52, 0.0, 0.3])
+    tick(ex, 400 * MS)
+    offer(ex, act(1, 300 * MS, delta=(0.01, 0.0, 0.0, 0, 0, 0, 1.0)), 410 * MS)  # no pose near
+    tick(ex, 420 * MS)
+    np.testing.assert_allclose(ex.arm.goals[-1][0], [0.53, 0.0, 0.3], atol=1e-9)
+    assert ex.counters["unanchored"] == 1
+
+
+def test_an_unknown_delta_from_is_refused():
+    with pytest.raises(ValueError, match="executor.delta_from"):
+        Executor(FakeArm(), Safety(SafetyLimits(), policy_period_s=0.2), delta_from="goal")
+
+
 def test_step_beyond_the_cap_is_clamped_and_reported(ex):
     armed(ex)
     offer(ex, act(1, 10 * MS, delta=(0.06, 0.0, 0, 0, 0, 0, 0)), 10 * MS)

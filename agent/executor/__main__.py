@@ -251,7 +251,8 @@ def body(ctx: WorkerContext, make_executor=Executor, on_exit=None) -> None:
     arm = FrankaArm(_arm_settings(cfg))
     if not _connect(arm, ctx):
         return
-    ex = make_executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz))
+    ex = make_executor(arm, Safety(cfg.safety, policy_period_s=1.0 / cfg.policy.rate_hz),
+                       delta_from=cfg.executor.delta_from)
     proc = None
     try:
         proc = ExecutorProcess(ctx, arm, ex)

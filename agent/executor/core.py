@@ -5,10 +5,21 @@ Each `tick(now_ns)` hands the newest action and the measured arm state to the sa
 decision on the arm: stream the goal (move, hold), or stop the session (stop). It starts
 disarmed; `arm_request(confirmed=True)` arms. Everything decided comes back as messages for
 the caller to publish: a `Command` whenever the goal changes, a `SafetyEvent` per decision.
+
+`delta_from` says what an action's translation is relative to. `measured` (the safety filter's
+own rule): the TCP measured when the action is applied. `capture`: the TCP measured when its
+frame was captured, which is what the policy saw and what its training data's deltas mean.
+The action is then re-expressed from the pose measured now before it reaches the filter, so
+the filter still clamps the step the arm will take. With a slow policy (1 s a step on a CPU)
+the arm has finished the previous action (~3 cm) between a frame's capture and the next
+action, and a delta from the measured pose repeats that motion: each step lands one step late
+(docs/training.md, session 37). The rotation is always the measured pose's (a held
+orientation is computed from the newest one, agent/reasoner/orientation.py).
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -34,6 +45,11 @@ SAME_HOST_AGE_NS = 10_000_000_000
 DROP_EVENT_PERIOD_NS = 1_000_000_000
 _DROP_REASONS = ("old_seq", "other_episode", "seq_jumps")
 _TOLD = _DROP_REASONS + ("seq_gaps",)
+# delta_from="capture": the measured positions kept (the arm reports at 100-1000 Hz; 2 s at
+# 1 kHz covers the longest action TTL), and how near the capture one must be.
+POSE_HISTORY = 2048
+CAPTURE_POSE_MAX_GAP_NS = 50_000_000
+DELTA_FROM = ("measured", "capture")
 
 
 @dataclass
@@ -44,8 +60,12 @@ class Outbox:
 
 
 class Executor:
-    def __init__(self, arm, safety: Safety):
-        self.arm, self.safety = arm, safety
+    def __init__(self, arm, safety: Safety, delta_from: str = "measured"):
+        if delta_from not in DELTA_FROM:
+            raise ValueError(f"executor.delta_from {delta_from!r}: one of {', '.join(DELTA_FROM)}")
+        self.arm, self.safety, self.delta_from = arm, safety, delta_from
+        self._poses = collections.deque(maxlen=POSE_HISTORY)  # (received_ns, position_m)
+        self._anchored = None  # ((source, seq), delta): the newest action, re-expressed once
         self._lock = threading.Lock()
         self._newest: Action | None = None
         self._stamp_ns = 0  # the newest action's capture time on this host's monotonic clock
@@ -57,7 +77,7 @@ class Executor:
         self._brake_now = False
         self.braked = False  # armed, session stopped by our brake; a fresh action resumes it
         self.counters = {"ticks": 0, "overruns": 0, "old_seq": 0, "other_episode": 0,
-                         "seq_jumps": 0, "seq_gaps": 0, "engage_failures": 0}
+                         "seq_jumps": 0, "seq_gaps": 0, "engage_failures": 0, "unanchored": 0}
         self._told = dict.fromkeys(_TOLD, 0)
         self._last_drop = self._last_gap = ""  # the last dropped action, the last gap: for events
         self._told_ns = {"dropped": -DROP_EVENT_PERIOD_NS, "lost": -DROP_EVENT_PERIOD_NS}
@@ -177,7 +197,10 @@ class Executor:
             summary = ArmStateSummary(reading.robot_mode, reading.has_errors, reading.success_rate,
                                       reading.phase, max(0.0, (now - reading.received_ns) / 1e9),
                                       settling=stopping)
-        action = None if a is None or stopping else ActionInput(a.seq, a.delta, stamp, a.ttl_s)
+        if reading is not None and (not self._poses or reading.received_ns > self._poses[-1][0]):
+            self._poses.append((reading.received_ns, np.asarray(reading.position_m, float)))
+        action = None if a is None or stopping else \
+            ActionInput(a.seq, self._delta_of(a, stamp, measured), stamp, a.ttl_s)
         d = self.safety.tick(now, measured, summary, action)
         self.state, self.reason = d.state_name, d.reason
         out.events += [self._event(now, e) for e in d.events]
@@ -210,6 +233,40 @@ class Executor:
                 self._last = applied
             out.commands.append(self._command(now, d, applied, measured))
         return out
+
+    def _delta_of(self, a: Action, stamp_ns: int, measured: Pose | None):
+        """The action's delta as the safety layer takes it, from the measured pose: the policy's
+        own (`delta_from` measured), or its translation re-based from the pose measured at the
+        frame's capture (`capture`; as sent where that pose is not in the history, counted)."""
+        if self.delta_from != "capture" or measured is None:
+            return a.delta
+        key = (a.source, a.seq)
+        if self._anchored is not None and self._anchored[0] == key:
+            return self._anchored[1]
+        at = self._pose_at(stamp_ns)
+        try:
+            d = np.asarray(a.delta, dtype=float)
+            ok = d.shape == (7,) and at is not None
+        except (TypeError, ValueError):
+            ok = False  # malformed: the safety layer rejects it as sent
+        if ok:
+            d = d.copy()
+            d[:3] += at - np.asarray(measured.position_m, float)
+            delta = tuple(float(x) for x in d)
+        else:
+            delta = a.delta
+            if at is None:
+                self.counters["unanchored"] += 1
+        self._anchored = (key, delta)
+        return delta
+
+    def _pose_at(self, t_ns: int):
+        """The position measured nearest `t_ns`, or None if none is within
+        CAPTURE_POSE_MAX_GAP_NS."""
+        if not self._poses:
+            return None
+        t, p = min(self._poses, key=lambda item: abs(item[0] - t_ns))
+        return p if abs(t - t_ns) <= CAPTURE_POSE_MAX_GAP_NS else None
 
     def _resume(self, out: Outbox, now: int) -> bool:
         try:
