@@ -256,7 +256,11 @@ class Executor:
         else:
             delta = a.delta
             if at is None:
-                self.counters["unanchored"] += 1
+                n = self.counters["unanchored"] = self.counters["unanchored"] + 1
+                if n in (1, 10, 100) or n % 1000 == 0:
+                    log.warning("executor: no measured pose within %d ms of action %s/%d's "
+                                "capture (%d so far): applied from the measured pose",
+                                CAPTURE_POSE_MAX_GAP_NS // 1_000_000, a.source, a.seq, n)
         self._anchored = (key, delta)
         return delta
 
