@@ -65,8 +65,9 @@ class PolicyLoop:
         self.instruction.put(msg)
 
     def on_status(self, msg: ExecutorStatus, key: str) -> None:
-        """The arm's measured state, for a policy that takes it; a report without a usable pose
-        (no arm connected yet) is counted and left out."""
+        """The arm's measured state, for a policy that takes it, and its newest orientation,
+        for a held rotation; a report without a usable pose (no arm connected yet) is counted
+        and left out."""
         if self.hold and len(msg.ee_pose) >= 7:
             self._orientation = (msg.t_mono_ns, tuple(msg.ee_pose[3:7]))
         if not self.reasoner.proprio_dims:
