@@ -197,7 +197,8 @@ class Executor:
             summary = ArmStateSummary(reading.robot_mode, reading.has_errors, reading.success_rate,
                                       reading.phase, max(0.0, (now - reading.received_ns) / 1e9),
                                       settling=stopping)
-        if reading is not None and (not self._poses or reading.received_ns > self._poses[-1][0]):
+        if self.delta_from == "capture" and reading is not None and \
+                (not self._poses or reading.received_ns > self._poses[-1][0]):
             self._poses.append((reading.received_ns, np.asarray(reading.position_m, float)))
         action = None if a is None or stopping else \
             ActionInput(a.seq, self._delta_of(a, stamp, measured), stamp, a.ttl_s)

@@ -17,11 +17,9 @@ Numpy only (the robot side).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from safety.rotation import rotvec_between
+from safety.rotation import canonical_quat, rotvec_between
 
 ROTATION_MODES = ("auto", "policy", "hold")
 # The ready pose's TCP orientation (x, y, z, w): pointing down, x forward. The Panda's ready
@@ -58,10 +56,8 @@ def held(delta, quat_xyzw) -> tuple[float, ...]:
     d = tuple(float(x) for x in delta)
     if len(d) != 7:
         raise ValueError(f"an action is 7 values (dx, dy, dz, rx, ry, rz, gripper); got {len(d)}")
-    q = None if quat_xyzw is None else tuple(float(x) for x in quat_xyzw)
-    if q is None or len(q) != 4 or not all(math.isfinite(x) for x in q) or \
-            math.hypot(*q) < 1e-6:
+    try:
+        r = tuple(float(x) for x in hold_step(canonical_quat(quat_xyzw)))
+    except (TypeError, ValueError):  # None, not 4 values, zero-length or not finite
         r = (0.0, 0.0, 0.0)
-    else:
-        r = tuple(float(x) for x in hold_step(q))
     return d[:3] + r + d[6:]
