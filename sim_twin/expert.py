@@ -17,10 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.bus.messages import TwinState
+from agent.reasoner.orientation import READY_XYZW, hold_step
 from safety.rotation import compose_rotvec, quat_from_rotvec, rotvec_between
 
-# The TCP pointing down, x forward (the ready pose's orientation).
-DOWN_XYZW = np.array([1.0, 0.0, 0.0, 0.0])
+# The TCP pointing down, x forward (the ready pose's orientation, which the agent's held
+# rotation returns to).
+DOWN_XYZW = np.array(READY_XYZW)
 # Expert.sync: an arm over the object within this (horizontally), below the hover point, goes
 # straight down rather than back up to the hover point.
 SYNC_DESCEND_XY_M = 0.012
@@ -92,11 +94,7 @@ def step_toward(position, quaternion, goal_position, goal_quaternion, p: ExpertP
     n = float(np.linalg.norm(d))
     if n > p.max_step_m:
         d *= p.max_step_m / n
-    r = rotvec_between(quaternion, goal_quaternion)
-    a = float(np.linalg.norm(r))
-    if a > p.max_step_rad:
-        r *= p.max_step_rad / a
-    return np.r_[d, r]
+    return np.r_[d, hold_step(quaternion, goal_quaternion, p.max_step_rad)]
 
 
 class Expert:

@@ -24,7 +24,7 @@ from safety.rotation import canonical_quat, rotvec_between
 ROTATION_MODES = ("auto", "policy", "hold")
 # The ready pose's TCP orientation (x, y, z, w): pointing down, x forward. The Panda's ready
 # joint configuration (q = 0, -pi/4, 0, -3pi/4, 0, pi/2, pi/4) gives it, and the twin's
-# READY_Q_RAD homes there (sim_twin.expert.DOWN_XYZW is the same).
+# READY_Q_RAD homes there (sim_twin.expert.DOWN_XYZW is this one).
 READY_XYZW = (1.0, 0.0, 0.0, 0.0)
 # At most this much turn a step back to it: the twin expert's cap (ExpertParams.max_step_rad),
 # under the safety filter's 0.15 rad (safety.limits).
