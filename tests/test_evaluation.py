@@ -98,7 +98,10 @@ def _result(mode, suite, successes, ms, group="table1"):
 
 def test_summary_and_report(tmp_path):
     from agent.evaluation.report import summarize, write_report
-    results = [_result("ecot", "twin-object", [True, False], [900, 1100]),
+    counted = _result("fast", "twin-goal", [False, True], [500])
+    counted["episodes"][0].update(steps=100, actions_applied=60, actions_late=30)
+    counted["episodes"][1].update(steps=50, actions_applied=50, actions_late=0)
+    results = [_result("ecot", "twin-object", [True, False], [900, 1100]), counted,
                _result("ecot", "twin-goal", [True, True], [1000]),
                _result("ecot", "twin-ood", [False], [1000]),
                _result("fast", "twin-object", [True], [400, 600])]
@@ -114,10 +117,13 @@ def test_summary_and_report(tmp_path):
                "ablation_skipped": {"ecot-every-5-2": "not registered"}, "faithfulness": af}
     path = write_report(tmp_path, summary, {"ood": True, "ablation_suite": "twin-object"})
     text = path.read_text()
-    assert "| ecot | 50 | 100 | 75 | 0 | 1000 ± 71 |" in text
+    assert "| ecot | 50 | 100 | 75 | 0 | 1000 ± 71 | – |" in text  # results without counts
+    assert modes["fast"]["actions"] == {"published": 150, "applied_rate": 0.7333,
+                                        "late_rate": 0.2}
+    assert "| fast | 100 | 50 | 75 | – | 500 ± 82 | 73 / 20 |" in text
     assert "| 5 | 1 | `ecot-5step` | 100 |" in text and "not run: not registered" in text
     assert (tmp_path / "table1.png").exists() and (tmp_path / "faithfulness.png").exists()
-    assert json.loads((tmp_path / "summary.json").read_text())["modes"]["fast"]["success_rate"] == 1.0
+    assert json.loads((tmp_path / "summary.json").read_text())["modes"]["fast"]["success_rate"] == 0.75
 
 
 def test_the_host_speed_figure_grows_with_the_work():
@@ -186,4 +192,11 @@ def test_one_episode_through_the_full_agent(tmp_path):
     (result,) = (tmp_path / "report" / "jobs").glob("*/result.json")
     (episode,) = json.loads(result.read_text())["episodes"]
     assert episode["end_reason"] == "step limit" and 6 <= episode["steps"] <= 9
+    # Late: the steps that took longer than the 1.5 s TTL (the first one can, warming up; the
+    # step's time leaves out the frame's age at its start, under ~0.2 s). The on-time ones are
+    # applied, but for the last (cut by the end of the episode) or one captured before the arm.
+    ms = [st["ms"] for st in json.loads(result.read_text())["steps"]]
+    late, applied = episode["actions_late"], episode["actions_applied"]
+    assert sum(m > 1500 for m in ms) <= late <= sum(m > 1300 for m in ms), (episode, ms)
+    assert episode["steps"] - late - 2 <= applied <= episode["steps"] - late, (episode, ms)
     assert episode["duration_s"] < 20

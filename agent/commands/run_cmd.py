@@ -108,7 +108,8 @@ class _Progress:
         self.close()
         outcome = {True: "success", False: "failure", None: "ended"}[r.success]
         print(f"episode {r.index + 1}/{self.episodes}: {outcome} ({r.end_reason}) in "
-              f"{r.duration_s:.1f} s, {r.steps} actions, task {r.task}: {r.mcap}", file=sys.stderr)
+              f"{r.duration_s:.1f} s, {r.steps} actions ({r.applied} applied, {r.late} late, "
+              f"{r.rearmed} re-arms), task {r.task}: {r.mcap}", file=sys.stderr)
         self.index += 1
 
     def close(self) -> None:

@@ -51,8 +51,10 @@ def run_jobs(jobs: list[Job], s: EvalSettings, work_dir: Path, parallel: int = 1
             results[i] = _read(jobs[i], jdir, proc.returncode)
             r = results[i]
             ok = sum(bool(e.get("success")) for e in r["episodes"])
+            applied = sum(int(e.get("actions_applied", 0)) for e in r["episodes"])
             log(f"  [{len(results)}/{len(jobs)}] {jobs[i].mode:<18} {jobs[i].task:<40} "
-                f"{ok}/{len(r['episodes'])} succeeded, {len(r['steps'])} steps, "
+                f"{ok}/{len(r['episodes'])} succeeded, {len(r['steps'])} steps "
+                f"({applied} applied), "
                 f"{r.get('wall_s', 0):.0f} s" + (f"  ERROR {r['error']}" if r.get("error") else ""))
     return [results[i] for i in range(len(jobs))]
 

@@ -19,7 +19,9 @@ def _rate(eps: list[dict]) -> float | None:
 
 def summarize(results: list[dict], group: str) -> dict:
     """{MODE: {"suites": {SUITE: {"success_rate", "episodes"}}, "success_rate" (mean over the
-    main suites run), "ood_success_rate", "latency_ms": {"mean", "std", "n"}, "errors"}}."""
+    main suites run), "ood_success_rate", "latency_ms": {"mean", "std", "n"}, "actions":
+    {"published", "applied_rate", "late_rate"} (None for results without the counts),
+    "errors"}}."""
     out: dict[str, dict] = {}
     for r in (r for r in results if r["group"] == group):
         m = out.setdefault(r["mode"], {"suites": {}, "_eps": {}, "_ms": [], "errors": [],
@@ -27,10 +29,18 @@ def summarize(results: list[dict], group: str) -> dict:
         m["reused"] |= bool(r.get("reused"))  # Table 1's runs, counted again in the ablation
         m["_eps"].setdefault(r["suite"], []).extend(r["episodes"])
         m["_ms"] += [s["ms"] for s in r["steps"] if s.get("ms") is not None]
+        m.setdefault("_act", []).extend(
+            (int(e.get("steps", 0)), int(e["actions_applied"]), int(e.get("actions_late", 0)))
+            for e in r["episodes"] if "actions_applied" in e)
         if r.get("error"):
             m["errors"].append(f"{r['task']}: {r['error']}")
     for m in out.values():
-        eps, ms = m.pop("_eps"), m.pop("_ms")
+        eps, ms, act = m.pop("_eps"), m.pop("_ms"), m.pop("_act", [])
+        published = sum(a[0] for a in act)
+        m["actions"] = ({"published": published,
+                         "applied_rate": round(sum(a[1] for a in act) / published, 4),
+                         "late_rate": round(sum(a[2] for a in act) / published, 4)}
+                        if published else None)
         m["suites"] = {s: {"success_rate": _rate(e), "episodes": len(e)} for s, e in eps.items()}
         main = [v["success_rate"] for s, v in m["suites"].items()
                 if s != OOD_SUITE and v["success_rate"] is not None]
@@ -51,15 +61,21 @@ def _lat(m) -> str:
     return "–" if lat["mean"] is None else f"{lat['mean']:.0f} ± {lat['std']:.0f}"
 
 
+def _applied(m) -> str:
+    a = m.get("actions")
+    return "–" if not a else f"{_pct(a['applied_rate'])} / {_pct(a['late_rate'])}"
+
+
 def table1_md(modes: dict, ood: bool) -> str:
     suites = [s for s in MAIN_SUITES if any(s in m["suites"] for m in modes.values())]
     head = ["Method"] + [f"{s} SR (%)" for s in suites] + ["Average SR (%)"]
-    head += (["OOD SR (%)"] if ood else []) + ["Latency per step (ms)"]
+    head += (["OOD SR (%)"] if ood else []) + ["Latency per step (ms)",
+                                               "Actions applied / late (%)"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for mode, m in modes.items():
         cells = [mode] + [_pct(m["suites"].get(s, {}).get("success_rate")) for s in suites]
         cells += [_pct(m["success_rate"])] + ([_pct(m.get("ood_success_rate"))] if ood else [])
-        rows.append("| " + " | ".join(cells + [_lat(m)]) + " |")
+        rows.append("| " + " | ".join(cells + [_lat(m), _applied(m)]) + " |")
     n = {s: max((m["suites"].get(s, {}).get("episodes", 0) for m in modes.values()), default=0)
          for s in suites}
     return "\n".join(rows) + "\n\nEpisodes per suite and mode: " + \
@@ -147,6 +163,12 @@ def write_report(out_dir: Path, summary: dict, settings: dict) -> Path:
                   "Latency: the reasoning worker's time per control step (frame in → action out), "
                   "every step of every episode. On a CPU host it scales with the host's speed "
                   "(the settings' `python_loop_ms`: a fixed Python loop, lower is faster).\n",
+                  "Actions applied / late: of the policy's actions, the share the executor moved "
+                  "on, and the share already older than their TTL when published (the step took "
+                  "longer than an action may live: no executor may apply it). The rest came while "
+                  "the arm was disarmed after a silence stop, or were captured before its re-arm. "
+                  "A mode well under 100 % applied was held back by its speed on this host as "
+                  "much as by the policy.\n",
                   "![table 1](table1.png)\n"]
     if "ablation" in summary:
         parts += ["## Table 4: update frequency of high/low-level reasoning "

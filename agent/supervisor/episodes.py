@@ -3,6 +3,12 @@
 Sequence: reset the twin (sim) → `EpisodeEvent(start)` → arm (sim: the supervisor is the
 operator; real: a person runs `ecot-agent arm`) → `Instruction` → wait for success, the time
 or step limit, or a stop → disarm → `EpisodeEvent(end)`.
+
+Per episode it counts the policy's actions (`steps`), the ones the executor moved on
+(`applied`: a `move` Command carrying the action) and the ones already older than their TTL
+when the policy published them (`late`: the policy's step took longer than the action may
+live, so no executor may apply it). A slow policy's episode can run its whole step budget
+while applying a fraction of it; these counts say so.
 """
 
 from __future__ import annotations
@@ -14,15 +20,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..bus.keys import Keys
-from ..bus.messages import (Action, EpisodeEvent, ExecutorStatus, Instruction, Trace, TwinState,
-                            now_ns)
+from ..bus.messages import (Action, Command, EpisodeEvent, ExecutorStatus, Instruction, Trace,
+                            TwinState, now_ns)
 from ..bus.query import QueryError, query_json
 from ..bus.session import Bus
 from ..config import AgentConfig
 
 log = logging.getLogger("ecot.supervisor")
 
+# Sim: after a silence stop the supervisor (the operator) arms again, at most once a second;
+# a refused re-arm (the node still stopping the last session, ~0.3-1 s) is retried sooner: an
+# action captured after the stop and arriving before the re-arm is lost, and the next one
+# captured before it is ignored (a safety rule), so every retry period costs actions.
 REARM_EVERY_S = 1.0
+REARM_RETRY_S = 0.2
 # After the step limit's last action, the time it gets to take effect before the episode ends,
 # on top of one policy period (its motion): its success still counts.
 STEP_LIMIT_GRACE_S = 0.15
@@ -45,11 +56,15 @@ class EpisodeResult:
     mcap: str
     rearmed: int = 0
     end_reason: str = ""
+    applied: int = 0  # actions the executor moved on
+    late: int = 0     # actions older than their TTL when published: never applicable
 
     def to_json(self) -> dict:
         return {"task": self.task, "instruction": self.instruction, "success": self.success,
                 "steps": self.steps, "duration_s": round(self.duration_s, 3), "mcap": self.mcap,
-                "episode_id": self.episode_id, "end_reason": self.end_reason}
+                "episode_id": self.episode_id, "end_reason": self.end_reason,
+                "actions_applied": self.applied, "actions_late": self.late,
+                "rearmed": self.rearmed}
 
 
 class EpisodeRunner:
@@ -60,7 +75,9 @@ class EpisodeRunner:
         self.on_trace = on_trace
         self._lock = threading.Lock()
         self._episode = ""
-        self._steps = 0
+        self._steps = self._applied = self._late = 0
+        self._last_applied_seq: int | None = None
+        self._max_ttl_s = cfg.safety.max_action_ttl_s
         self._success = False
         self._executor_state = ""
         self._instruction_seq = 0
@@ -68,6 +85,7 @@ class EpisodeRunner:
         health.on_change(self._on_health)
         bus.subscribe(keys.action, Action, self._on_action)
         bus.subscribe(keys.executor_status, ExecutorStatus, self._on_status)
+        bus.subscribe(keys.command, Command, self._on_command)
         if on_trace is not None:
             bus.subscribe(keys.trace, Trace, lambda m, k: on_trace(m)
                           if m.episode_id == self._episode else None)
@@ -77,9 +95,22 @@ class EpisodeRunner:
     # -- bus callbacks -----------------------------------------------------------------------
 
     def _on_action(self, msg: Action, key: str) -> None:
+        ttl_s = min(msg.ttl_s, self._max_ttl_s)
+        late = (msg.t_ready_mono_ns - msg.t_capture_mono_ns) / 1e9 > ttl_s
         with self._lock:
             if msg.episode_id == self._episode:
                 self._steps += 1
+                self._late += late
+
+    def _on_command(self, msg: Command, key: str) -> None:
+        """A move on a new action counts it applied (an action is applied once; a restarted
+        policy counts from 1 again, so the count is of changes, not of distinct numbers)."""
+        if msg.kind != "move" or msg.action_seq < 0:
+            return
+        with self._lock:
+            if msg.episode_id == self._episode and msg.action_seq != self._last_applied_seq:
+                self._applied += 1
+                self._last_applied_seq = msg.action_seq
 
     def _on_status(self, msg: ExecutorStatus, key: str) -> None:
         with self._lock:
@@ -143,6 +174,8 @@ class EpisodeRunner:
         mcap = self.run_dir / f"{episode_id}.mcap"
         with self._lock:
             self._episode, self._steps, self._success = episode_id, 0, False
+            self._applied = self._late = 0
+            self._last_applied_seq = None
         _, wall = now_ns()
         self.bus.publish(self.keys.episode, EpisodeEvent(
             episode_id=episode_id, index=index, event="start", task=task, instruction=instruction,
@@ -165,14 +198,16 @@ class EpisodeRunner:
         self.disarm(f"episode {reason}")
         with self._lock:
             success, steps = (self._success if cfg.mode == "sim" else None), self._steps
+            applied, late = self._applied, self._late
             self._episode = ""  # late actions and traces belong to no episode
         _, wall = now_ns()
         self.bus.publish(self.keys.episode, EpisodeEvent(
             episode_id=episode_id, index=index, event="end", task=task, instruction=instruction,
             t_wall_ns=wall, success=bool(success), duration_s=duration, steps=steps,
-            meta={"mcap": str(mcap), "end_reason": reason}))
+            meta={"mcap": str(mcap), "end_reason": reason, "actions_applied": applied,
+                  "actions_late": late}))
         return EpisodeResult(index, episode_id, task, instruction, success, steps, duration,
-                             str(mcap), rearmed, reason)
+                             str(mcap), rearmed, reason, applied, late)
 
     def _arm_for_episode(self) -> int:
         if not self.cfg.executor.arm_on_start:
@@ -191,7 +226,7 @@ class EpisodeRunner:
     def _wait_episode(self, t0: float, rearmed: int) -> tuple[str, int]:
         limit, max_steps = self.cfg.episodes.max_duration_s, self.cfg.episodes.max_steps
         grace_s = STEP_LIMIT_GRACE_S + 1.0 / self.cfg.policy.rate_hz
-        last_arm, t_last_step = time.monotonic(), None
+        next_arm, t_last_step, refused = time.monotonic() + REARM_EVERY_S, None, ""
         while not self.stopping.is_set():
             now = time.monotonic()
             with self._lock:
@@ -207,11 +242,18 @@ class EpisodeRunner:
                 if now - t_last_step > grace_s:
                     return "step limit", rearmed
             if (self.cfg.executor.arm_on_start and state in ("stopped", "disarmed")
-                    and now - last_arm > REARM_EVERY_S and self.health.alive("policy")
+                    and now >= next_arm and self.health.alive("policy")
                     and self.health.alive("executor")):
-                last_arm = now
-                if not self.arm():
+                error = self.arm()
+                if not error:
                     rearmed += 1
+                    next_arm, refused = time.monotonic() + REARM_EVERY_S, ""
                     log.info("re-armed the executor after a stop (sim)")
+                else:
+                    next_arm = time.monotonic() + REARM_RETRY_S
+                    if error != refused:
+                        log.info("re-arm refused (%s); retrying every %.1f s", error,
+                                 REARM_RETRY_S)
+                    refused = error
             time.sleep(0.05)
         return "stopped by the operator", rearmed
