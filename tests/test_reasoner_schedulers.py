@@ -182,3 +182,26 @@ def test_registries_name_the_choices(engine):
         make_scheduler("fastest", engine)
     with pytest.raises(ValueError, match="transformers"):
         make_engine("tensorrt", engine.policy)
+
+
+def test_a_reasoning_step_stops_at_an_action_token(engine):
+    """A reasoning step never holds an action token: its generation stops at the first one,
+    which the step's content leaves out (a model off its data, a twin checkpoint low down,
+    would otherwise write action tokens up to the step's cap), and the next tag follows."""
+    from agent.reasoner.engines.base import GenRequest
+    policy = engine.policy
+    actions = set(range(policy.actions.first_id, policy.actions.vocab_size))
+    stops = policy.stop_ids()
+    assert actions <= set(stops) and policy.eos_id in stops
+    assert not actions & {ids[0] for ids in policy.tag_ids.values()}  # no tag is an action
+    prompt = tuple(policy.prefix_ids(INSTRUCTION, policy.encode_image(frames(1)[0], None)))
+    free = engine.generate([GenRequest(prompt, 80)])[0].ids
+    first = next(i for i, t in enumerate(free) if t in set(stops))
+    assert free[first] in actions  # the random model writes an action token before any stop
+    out = engine.generate([GenRequest(prompt, 80, stops)])[0].ids
+    assert out == free[:first + 1]
+    sched = make_scheduler("ecot", engine)  # natural lengths: each step ends at a stop id
+    d = sched.step(Observation(frames(1)[0], INSTRUCTION, 0))
+    for tag, content in d.steps:
+        assert not actions & set(content), tag
+    assert len(d.action_ids) == 7

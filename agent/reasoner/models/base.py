@@ -207,8 +207,14 @@ class PolicyModel:
                                      skip_special_tokens=False).strip()
 
     def stop_ids(self) -> tuple[int, ...]:
-        """Ids that end a step: any single-token tag, and EOS."""
-        return tuple(t[0] for t in self.tag_ids.values() if len(t) == 1) + (self.eos_id,)
+        """Ids that end a reasoning step: any single-token tag, EOS, and the action tokens. A
+        reasoning step never holds an action token; a model that writes one has left ECoT's
+        format (twin checkpoints off their data do, low down: "close gripper,<act_255>...")
+        and would write action tokens up to the step's cap, a second of decoding on a CPU.
+        Stopped there, the step keeps the text before it and the next tag follows."""
+        a = self.actions
+        return tuple(t[0] for t in self.tag_ids.values() if len(t) == 1) + (self.eos_id,) + \
+            tuple(range(a.first_id, a.vocab_size))
 
 
 def wrap_embeddings(lm: nn.Module, num_image_tokens: int, keep: int = 16) -> ImageTable:
