@@ -24,18 +24,19 @@ def summarize(results: list[dict], group: str) -> dict:
     "errors"}}."""
     out: dict[str, dict] = {}
     for r in (r for r in results if r["group"] == group):
-        m = out.setdefault(r["mode"], {"suites": {}, "_eps": {}, "_ms": [], "errors": [],
-                                       "label": r.get("label", ""), "reused": False})
+        m = out.setdefault(r["mode"], {"suites": {}, "_eps": {}, "_ms": [], "_act": [],
+                                       "errors": [], "label": r.get("label", ""),
+                                       "reused": False})
         m["reused"] |= bool(r.get("reused"))  # Table 1's runs, counted again in the ablation
         m["_eps"].setdefault(r["suite"], []).extend(r["episodes"])
         m["_ms"] += [s["ms"] for s in r["steps"] if s.get("ms") is not None]
-        m.setdefault("_act", []).extend(
+        m["_act"].extend(
             (int(e.get("steps", 0)), int(e["actions_applied"]), int(e.get("actions_late", 0)))
             for e in r["episodes"] if "actions_applied" in e)
         if r.get("error"):
             m["errors"].append(f"{r['task']}: {r['error']}")
     for m in out.values():
-        eps, ms, act = m.pop("_eps"), m.pop("_ms"), m.pop("_act", [])
+        eps, ms, act = m.pop("_eps"), m.pop("_ms"), m.pop("_act")
         published = sum(a[0] for a in act)
         m["actions"] = ({"published": published,
                          "applied_rate": round(sum(a[1] for a in act) / published, 4),
