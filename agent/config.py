@@ -125,6 +125,13 @@ class PolicyConfig:
     rate_hz: float = 5.0
     # An action older than this is never applied (the executor holds instead).
     action_ttl_s: float = 0.5
+    # Reasoner: a step's frame is captured at least this long after the previous action was
+    # published, so the policy sees the arm after that action has moved it (the executor
+    # applies it within a tick; a 3 cm step at 0.25 m/s takes ~0.2 s). A policy trained on
+    # demonstrations that observe each state one 5 Hz period after the last action (the twin's
+    # recorder, Bridge) otherwise acts on the state before its own last action: every step
+    # lands on top of the one before. 0: the newest frame at once (steps back to back).
+    settle_s: float = 0.0
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"
     engine: Literal["transformers", "vllm"] = "transformers"
@@ -158,6 +165,8 @@ class PolicyConfig:
         require(0.5 <= self.rate_hz <= 50, "policy.rate_hz", "must be within 0.5..50 Hz")
         require(0.05 <= self.action_ttl_s <= 2.0, "policy.action_ttl_s",
                 "must be within 0.05..2 s; a stale action must never move the arm")
+        require(0 <= self.settle_s <= 1.0, "policy.settle_s",
+                "must be within 0..1 s (the wait after an action before the next frame)")
         require(0 <= self.cpu_nice <= 19, "policy.cpu_nice", "must be within 0..19")
 
 

@@ -56,6 +56,11 @@ def test_policy_nice_out_of_range_names_key(tmp_path):
         load_config(write(tmp_path, "policy:\n  cpu_nice: 25\n"))
 
 
+def test_policy_settle_out_of_range_names_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"policy.settle_s.*0..1 s"):
+        load_config(write(tmp_path, "policy:\n  settle_s: 2.5\n"))
+
+
 def test_reasoner_lowers_only_its_own_threads():
     """policy.cpu_nice: the calling thread (and threads it starts) go to the nice value; a
     thread started before keeps its own."""

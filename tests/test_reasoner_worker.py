@@ -182,3 +182,46 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
     step = hold_step(tilted)  # 0.206 rad of tilt: the capped step back
     assert all(np.allclose(a.delta[3:6], step, atol=1e-9) for a in actions[:fed]), \
         [a.delta for a in actions]
+
+
+def test_with_settle_s_each_frame_is_captured_after_the_arm_moved_on_the_last_action(
+        tmp_path, tmp_path_factory):
+    """`policy.settle_s`: the worker acts on a frame captured at least that long after it
+    published its previous action (the arm has moved on it), not on the newest frame at once;
+    so at a rate far above what the settle allows, actions come no faster than one a settle."""
+    ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    settle_s = 0.3
+    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
+                                          "mode": "fast-async", "rate_hz": 20.0,
+                                          "action_ttl_s": 2.0, "settle_s": settle_s})
+    cfg = load_config(path)
+    keys = Keys(cfg.robot, cfg.camera.name)
+    actions = []
+    with open_session(cfg.bus, listen_anchor=True) as session:
+        bus = Bus(session)
+        bus.subscribe(keys.action, Action, lambda m, k: actions.append(m))
+        stop = threading.Event()
+
+        def feed():
+            seq = 0
+            while not stop.wait(0.02):  # 50 fps
+                seq += 1
+                mono, wall = now_ns()
+                bus.publish(keys.camera("color"), Frame(seq, "front", mono, wall, 640, 480, "jpeg",
+                                                         jpeg(seq % 40)), drop=True)
+                if seq % 10 == 1:
+                    bus.publish(keys.instruction, Instruction(1, "ep1", "Pick up the red cube",
+                                                              time.time_ns(), seq == 1))
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        with WorkerProcess(path, stop) as proc:
+            wait_for(lambda: len(actions) >= 8, 120)
+        bus.close()
+    assert proc.returncode == 0, proc.out
+    assert len(actions) >= 8, proc.out
+    for prev, a in zip(actions, actions[1:]):
+        # The newest frame once the settle is over (received within FRESH_FRAME_NS of it).
+        assert a.t_capture_mono_ns >= prev.t_ready_mono_ns + settle_s * 1e9 - 15e6, (prev, a)
+    span_s = (actions[-1].t_ready_mono_ns - actions[1].t_ready_mono_ns) / 1e9
+    assert span_s >= (len(actions) - 2) * settle_s

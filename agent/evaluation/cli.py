@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy.action_ttl_s and safety.max_action_ttl_s for every mode")
     p.add_argument("--stop-after-s", type=float, default=EvalSettings.stop_after_s,
                    help="safety.stop_after_s (must stay under franka-node's 2 s)")
+    p.add_argument("--settle-s", type=float, default=EvalSettings.settle_s,
+                   help="policy.settle_s for every mode: each step's frame is captured this long "
+                        "after the previous action (default: the base config's)")
     p.add_argument("--seed", type=int, default=EvalSettings.seed)
     p.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 2) // 4),
                    help="jobs at once (each is 4 worker processes)")
@@ -68,7 +71,7 @@ def run(args) -> int:
                      max_steps_per_stage=args.max_steps,
                      max_duration_s=args.max_duration_s, seed=args.seed,
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
-                     logger=not args.no_logger)
+                     settle_s=args.settle_s, logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]
     if unknown:

@@ -51,6 +51,7 @@ class EvalSettings:
     action_ttl_s: float = 1.5       # policy.action_ttl_s and safety.max_action_ttl_s
     stop_after_s: float = 1.9       # safety.stop_after_s (franka-node's own stop is 2 s)
     rate_hz: float = 5.0
+    settle_s: float | None = None   # policy.settle_s for every mode (None: the base config's)
     logger: bool = True             # record MCAP like a real run
     # The twin's depth stream (camera.depth). The twin policy reads color only; depth at 15 fps
     # costs the twin's renderer, the bus and the logger's compression CPU the policy would use.
@@ -157,6 +158,8 @@ def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
     cfg.setdefault("camera", {})["depth"] = s.camera_depth
     cfg["policy"] = dict(cfg.get("policy", {}), kind="reasoner", mode=job.mode, model=model,
                          engine=s.engine, rate_hz=s.rate_hz, action_ttl_s=s.action_ttl_s)
+    if s.settle_s is not None:
+        cfg["policy"]["settle_s"] = s.settle_s
     cfg.setdefault("safety", {}).update(max_action_ttl_s=s.action_ttl_s,
                                         stop_after_s=s.stop_after_s)
     cfg.setdefault("executor", {})["arm_on_start"] = True

@@ -48,6 +48,8 @@ class PolicyLoop:
         self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
         self.frame_wait_s = 1.5 / ctx.cfg.camera.fps
         self.ttl_s = ctx.cfg.policy.action_ttl_s
+        self.settle_ns = int(ctx.cfg.policy.settle_s * 1e9)
+        self.last_ready_ns = 0  # when the newest action was published
         self.mode = ctx.cfg.policy.mode
         self.action_seq = self.trace_seq = 0
         self.stale_drops = self.errors = self.no_arm_state = self.bad_arm_state = 0
@@ -128,6 +130,9 @@ class PolicyLoop:
             except Exception:  # a bad frame or an engine error: count, log, keep serving
                 self.errors += 1
                 log.exception("policy: inference failed (%d so far)", self.errors)
+                continue
+            # The next frame comes after the arm has moved on this action (`policy.settle_s`).
+            next_ns = max(next_ns, self.last_ready_ns + self.settle_ns)
 
     def _instruction(self):
         got = self.instruction.take(self._instr_version, 0)
@@ -156,6 +161,7 @@ class PolicyLoop:
             delta = held(delta, self._orientation_now())
         self._t += 1
         t_ready, t_ready_wall = now_ns()
+        self.last_ready_ns = t_ready
         infer_ms = (t_ready - t_start) / 1e6
         self.action_seq += 1
         self.ctx.bus.publish(self.ctx.keys.action, Action(
