@@ -127,7 +127,7 @@ class PolicyConfig:
     action_ttl_s: float = 0.5
     # Reasoner: a step's frame is captured at least this long after the previous action was
     # published, so the policy sees the arm after that action has moved it (the executor
-    # applies it within a tick; a 3 cm step at 0.25 m/s takes ~0.2 s). A policy trained on
+    # applies it within a tick; a 3 cm step at 0.25 m/s takes 0.2-0.3 s). A policy trained on
     # demonstrations that observe each state one 5 Hz period after the last action (the twin's
     # recorder, Bridge) otherwise acts on the state before its own last action: every step
     # lands on top of the one before. 0: the newest frame at once (steps back to back).
