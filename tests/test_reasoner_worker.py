@@ -221,7 +221,6 @@ def test_with_settle_s_each_frame_is_captured_after_the_arm_moved_on_the_last_ac
     assert proc.returncode == 0, proc.out
     assert len(actions) >= 8, proc.out
     for prev, a in zip(actions, actions[1:]):
-        # The newest frame once the settle is over (received within FRESH_FRAME_NS of it).
-        assert a.t_capture_mono_ns >= prev.t_ready_mono_ns + settle_s * 1e9 - 15e6, (prev, a)
+        assert a.t_capture_mono_ns >= prev.t_ready_mono_ns + settle_s * 1e9, (prev, a)
     span_s = (actions[-1].t_ready_mono_ns - actions[1].t_ready_mono_ns) / 1e9
     assert span_s >= (len(actions) - 2) * settle_s

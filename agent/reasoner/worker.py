@@ -12,6 +12,8 @@ executor's TTL holds the arm until the state is back.
 With the orientation held (`policy.rotation`; a position-only checkpoint by default), each
 action's rotation is the step from the newest reported orientation back to the ready pose's
 (agent/reasoner/orientation.py); with no report within `ARM_STATE_MAX_GAP_NS`, no turn.
+With `policy.settle_s` > 0, a step acts only on a frame captured at least that long after the
+previous action was published (the arm has moved on it); 0 (the default): the newest at once.
 """
 
 from __future__ import annotations
@@ -106,6 +108,8 @@ class PolicyLoop:
             if wait_s > 0 and self.ctx.stopping.wait(wait_s):
                 break
             frame, seen = self._fresh_frame(seen)
+            if self.settle_ns and frame.t_capture_mono_ns < self.last_ready_ns + self.settle_ns:
+                continue  # taken before the arm moved on the last action: the next (settle_s)
             instr = self._instruction()
             if instr is None:
                 continue
