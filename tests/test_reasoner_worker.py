@@ -57,6 +57,14 @@ class WorkerProcess:
         return self.proc.returncode
 
 
+def worker_config(tmp_path, tmp_path_factory, kind: str, **policy):
+    """The reasoning worker's run config on a tiny random `kind` checkpoint: path, cfg, keys."""
+    ckpt = tiny_checkpoint(kind, tmp_path_factory.getbasetemp() / "reasoner-ckpt")
+    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt), **policy})
+    cfg = load_config(path)
+    return path, cfg, Keys(cfg.robot, cfg.camera.name)
+
+
 def wait_for(cond, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not cond():
@@ -64,12 +72,8 @@ def wait_for(cond, timeout_s: float) -> None:
 
 
 def test_worker_publishes_actions_and_traces(tmp_path, tmp_path_factory):
-    ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
-    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
-                                          "mode": "fast-async", "rate_hz": 4.0,
-                                          "action_ttl_s": 2.0})
-    cfg = load_config(path)
-    keys = Keys(cfg.robot, cfg.camera.name)
+    path, cfg, keys = worker_config(tmp_path, tmp_path_factory, "twin", mode="fast-async",
+                                    rate_hz=4.0, action_ttl_s=2.0)
     actions, traces = [], []
     with open_session(cfg.bus, listen_anchor=True) as session:
         bus = Bus(session)
@@ -135,12 +139,8 @@ def test_a_policy_that_takes_the_arm_state_waits_for_the_executor(tmp_path, tmp_
     from agent.reasoner.orientation import READY_XYZW, hold_step
     from safety.rotation import compose_rotvec
     tilted = tuple(compose_rotvec(READY_XYZW, (0.05, -0.2, 0.0)))
-    ckpt = tiny_checkpoint("twin-proprio", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
-    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
-                                          "mode": "fast", "rate_hz": 4.0, "action_ttl_s": 2.0,
-                                          "rotation": "hold"})
-    cfg = load_config(path)
-    keys = Keys(cfg.robot, cfg.camera.name)
+    path, cfg, keys = worker_config(tmp_path, tmp_path_factory, "twin-proprio", mode="fast",
+                                    rate_hz=4.0, action_ttl_s=2.0, rotation="hold")
     actions = []
     with open_session(cfg.bus, listen_anchor=True) as session:
         bus = Bus(session)
@@ -189,13 +189,9 @@ def test_with_settle_s_each_frame_is_captured_after_the_arm_moved_on_the_last_ac
     """`policy.settle_s`: the worker acts on a frame captured at least that long after it
     published its previous action (the arm has moved on it), not on the newest frame at once;
     so at a rate far above what the settle allows, actions come no faster than one a settle."""
-    ckpt = tiny_checkpoint("twin", tmp_path_factory.getbasetemp() / "reasoner-ckpt")
     settle_s = 0.3
-    path = write_config(tmp_path, policy={"kind": "reasoner", "model": str(ckpt),
-                                          "mode": "fast-async", "rate_hz": 20.0,
-                                          "action_ttl_s": 2.0, "settle_s": settle_s})
-    cfg = load_config(path)
-    keys = Keys(cfg.robot, cfg.camera.name)
+    path, cfg, keys = worker_config(tmp_path, tmp_path_factory, "twin", mode="fast-async",
+                                    rate_hz=20.0, action_ttl_s=2.0, settle_s=settle_s)
     actions = []
     with open_session(cfg.bus, listen_anchor=True) as session:
         bus = Bus(session)

@@ -134,7 +134,6 @@ class PolicyLoop:
             except Exception:  # a bad frame or an engine error: count, log, keep serving
                 self.errors += 1
                 log.exception("policy: inference failed (%d so far)", self.errors)
-                continue
             # The next frame comes after the arm has moved on this action (`policy.settle_s`).
             next_ns = max(next_ns, self.last_ready_ns + self.settle_ns)
 
