@@ -132,6 +132,11 @@ class PolicyConfig:
     # recorder, Bridge) otherwise acts on the state before its own last action: every step
     # lands on top of the one before. 0: the newest frame at once (steps back to back).
     settle_s: float = 0.0
+    # Reasoner, a checkpoint with a stage head (models/stage.py): the frames in a row on which
+    # the head must pick one new step of the plan before SUBTASK moves to it (1: every frame's
+    # pick). Near a state boundary the head can flip between two steps every frame and their
+    # actions undo each other (agent/reasoner/stagehold.py).
+    stage_confirm_steps: int = 1
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"
     engine: Literal["transformers", "vllm"] = "transformers"
@@ -168,6 +173,9 @@ class PolicyConfig:
         require(0 <= self.settle_s <= 1.0, "policy.settle_s",
                 "must be within 0..1 s (the wait after an action before the next frame)")
         require(0 <= self.cpu_nice <= 19, "policy.cpu_nice", "must be within 0..19")
+        from .reasoner.stagehold import MAX_CONFIRM_STEPS  # torch-free
+        require(1 <= self.stage_confirm_steps <= MAX_CONFIRM_STEPS, "policy.stage_confirm_steps",
+                f"must be within 1..{MAX_CONFIRM_STEPS} frames (1: no hold)")
 
 
 @dataclass(frozen=True)

@@ -40,9 +40,11 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
     assert long.episodes.max_steps == 300  # two stages
     assert a.policy.settle_s == 0.0  # the base config's, unless the evaluation sets it
     settled = load_config(write_job_config(Job("ecot", "twin-object", "twin-object/cube_bowl", 1, 0),
-                                           EvalSettings(checkpoint="tiny", settle_s=0.2),
+                                           EvalSettings(checkpoint="tiny", settle_s=0.2,
+                                                        stage_confirm_steps=3),
                                            tmp_path / "settled"))
-    assert settled.policy.settle_s == 0.2
+    assert settled.policy.settle_s == 0.2 and settled.policy.stage_confirm_steps == 3
+    assert a.policy.stage_confirm_steps == 1
     assert a.bus.anchor != b.bus.anchor and a.arm.endpoint != b.arm.endpoint and a.robot != b.robot
     with pytest.raises(Exception):  # the safety layer's own checks still apply
         write_job_config(Job("ecot", "s", "twin-object/cube_bowl", 1, 0),

@@ -229,7 +229,7 @@ def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monke
     from agent.reasoner.models import relation, stage
     plans, subtasks = [], []
 
-    def steps(head, layout, plan_text, proprio):
+    def steps(head, layout, plan_text, proprio, hold=None):
         plans.append(plan_text)
         return {ecot.SUBTASK_REASONING: "The gripper has reached the bowl.",
                 ecot.SUBTASK: f"Grasp the bowl {len(plans)}."}

@@ -37,6 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settle-s", type=float, default=EvalSettings.settle_s,
                    help="policy.settle_s for every mode: each step's frame is captured this long "
                         "after the previous action (default: the base config's)")
+    p.add_argument("--stage-confirm-steps", type=int, default=EvalSettings.stage_confirm_steps,
+                   help="policy.stage_confirm_steps for every mode: frames in a row the stage "
+                        "head must pick a new plan step on before SUBTASK moves to it "
+                        "(default: the base config's)")
     p.add_argument("--seed", type=int, default=EvalSettings.seed)
     p.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 2) // 4),
                    help="jobs at once (each is 4 worker processes)")
@@ -71,7 +75,8 @@ def run(args) -> int:
                      max_steps_per_stage=args.max_steps,
                      max_duration_s=args.max_duration_s, seed=args.seed,
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
-                     settle_s=args.settle_s, logger=not args.no_logger)
+                     settle_s=args.settle_s, stage_confirm_steps=args.stage_confirm_steps,
+                     logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]
     if unknown:

@@ -14,6 +14,7 @@ import numpy as np
 
 from .actions import gripper_to_open01
 from .budget import Budget
+from .stagehold import StageHold
 
 log = logging.getLogger("ecot.reasoner")
 
@@ -28,6 +29,7 @@ class ReasonerSpec:
     cache_dir: str = ""         # where `tiny` is generated ("" = ~/.cache/ecot-agent)
     force_budget: bool | None = None  # None: forced ECoT step lengths iff random weights
     layout_heads: bool = True   # a checkpoint's layout heads write VISIBLE OBJECTS (models/heads.py)
+    stage_confirm_steps: int = 1  # frames the stage head's new step must hold (stagehold.py)
 
     @property
     def dtype(self) -> str:
@@ -97,11 +99,14 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
     force = policy.random_init if spec.force_budget is None else spec.force_budget
     if force:
         log.info("%s has random weights: forcing ECoT step lengths", policy.name)
-    return Reasoner(policy, engine, make_scheduler(spec.mode, engine, Budget() if force else None))
+    scheduler = make_scheduler(spec.mode, engine, Budget() if force else None)
+    scheduler.stage_hold = StageHold(spec.stage_confirm_steps)
+    return Reasoner(policy, engine, scheduler)
 
 
 def spec_from_config(cfg) -> ReasonerSpec:
     p = cfg.policy
     return ReasonerSpec(model=p.model, engine=p.engine, mode=p.mode, device=p.device,
                         unnorm_key=p.unnorm_key, layout_heads=p.layout_heads,
+                        stage_confirm_steps=p.stage_confirm_steps,
                         cache_dir=str(Path(cfg.logger.dir) / "cache"))

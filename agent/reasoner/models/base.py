@@ -188,14 +188,15 @@ class PolicyModel:
         return self.content_ids(relation_opening(self.relate, layout, self.decode(subtask_ids),
                                                  proprio))
 
-    def stage_ids(self, layout, plan_ids: list[int], proprio) -> dict[str, list[int]]:
+    def stage_ids(self, layout, plan_ids: list[int], proprio, hold=None) -> dict[str, list[int]]:
         """SUBTASK REASONING's and SUBTASK's content ids from the stage head for this frame's
-        `layout` under the trace's PLAN (content ids); {} where the decoder writes them."""
+        `layout` under the trace's PLAN (content ids); {} where the decoder writes them.
+        `hold`: the episode's StageHold (stagehold.py), or None for the head's own pick."""
         if self.stage is None or layout is None:
             return {}
         from .stage import stage_steps
         return {tag: self.content_ids(text) for tag, text in
-                stage_steps(self.stage, layout, self.decode(plan_ids), proprio).items()}
+                stage_steps(self.stage, layout, self.decode(plan_ids), proprio, hold).items()}
 
     def prefix_ids(self, instruction: str, image_ids: tuple[int, ...]) -> list[int]:
         """[BOS] + image + prompt text up to `ASSISTANT:` (the first tag comes next)."""

@@ -139,10 +139,11 @@ class StageHead(FittedHead):
         return int(self(torch.as_tensor(features(x))[None], mask)[0].argmax())
 
 
-def stage_steps(head: StageHead, layout, plan_text: str, proprio) -> dict[str, str]:
+def stage_steps(head: StageHead, layout, plan_text: str, proprio, hold=None) -> dict[str, str]:
     """{SUBTASK REASONING: text, SUBTASK: text} for this frame's `layout` (the layout heads')
     under the trace's PLAN, or {} where the decoder writes them: not a twin plan, no gripper
-    point, or no arm state (`proprio`: TCP x, y, z m and the hand's opening)."""
+    point, or no arm state (`proprio`: TCP x, y, z m and the hand's opening). `hold`: a
+    StageHold (agent/reasoner/stagehold.py) that keeps the step across frames, or None."""
     stages = parse_plan(plan_text)
     if not stages or layout is None or layout.gripper_px is None or proprio is None \
             or len(proprio) < 4:
@@ -150,7 +151,10 @@ def stage_steps(head: StageHead, layout, plan_text: str, proprio) -> dict[str, s
     x = stage_input(stages, layout.objects, layout.gripper_px, proprio, head.image_from_tcp)
     if x is None:
         return {}
-    s, k = divmod(head.slot(x), MAX_STEPS)
+    slot = head.slot(x)
+    if hold is not None:
+        slot = hold.slot(stages, slot)
+    s, k = divmod(slot, MAX_STEPS)
     st = stages[s]
     return {ecot.SUBTASK_REASONING: subtask_reason(st.goal, st.obj, st.place, k, s),
             ecot.SUBTASK: st.steps[k] + "."}

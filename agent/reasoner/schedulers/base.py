@@ -18,6 +18,7 @@ from ..actions import ACTION_DIM
 from ..budget import NATURAL_CAP_TOKENS, Budget
 from ..ecot import StepStats
 from ..engines.base import GenRequest, GenResult
+from ..stagehold import StageHold
 
 Steps = list[tuple[str, list[int]]]  # [(tag, content ids)], reasoning tags only
 
@@ -54,6 +55,9 @@ class Scheduler(ABC):
     def __init__(self, engine, budget: Budget | None = None):
         self.engine, self.policy, self.budget = engine, engine.policy, budget
         self.order = tuple(t for t in self.policy.order if t != ecot.ACTION)
+        # The stage head's step across frames (stagehold.py); no hold unless the run config
+        # asks for one (`policy.stage_confirm_steps`, set by build_reasoner).
+        self.stage_hold = StageHold()
 
     @abstractmethod
     def _step(self, ctx: "Ctx") -> tuple[list[int], Steps, list[StepStats], dict]:
@@ -68,7 +72,12 @@ class Scheduler(ABC):
                         self.engine.tokens_processed() - n0, extra)
 
     def reset(self) -> None:
-        """A new episode or instruction: forget cached reasoning."""
+        """A new episode or instruction: forget cached reasoning and the held stage."""
+        self.stage_hold.reset()
+        self._forget()
+
+    def _forget(self) -> None:
+        """A mode's own cached reasoning, forgotten at `reset`."""
 
     def close(self) -> None:
         ...
@@ -101,8 +110,11 @@ class Ctx:
         if plan is None:
             return
         self._staged = True
-        for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio).items():
-            self.written[tag], self.written_by[tag] = ids, "stage head"
+        hold = self.s.stage_hold
+        hold.last_held = False
+        by = {False: "stage head", True: "stage head, held"}
+        for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio, hold).items():
+            self.written[tag], self.written_by[tag] = ids, by[hold.last_held]
 
     def opening_for(self, tag: str, steps: Steps) -> list[int]:
         """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or

@@ -47,7 +47,7 @@ class FastExact(Scheduler):
         self.draft_tokens = draft_tokens
         self._prev: dict[str, list[int]] = {}
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         self._prev = {}
 
     def _limit(self, ctx: Ctx, tag: str) -> tuple[int, tuple[int, ...]]:

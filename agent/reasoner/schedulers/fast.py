@@ -49,7 +49,7 @@ class Fast(Scheduler):
         self.warm = warm
         self._prev: Steps = []
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         self._prev = []
 
     def _step(self, ctx: Ctx):
@@ -109,7 +109,7 @@ class FastAsync(Scheduler):
         self._refresh_t0 = 0.0
         self.refreshes = 0
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         with self._lock:
             self._cache, self._epoch = [], self._epoch + 1
 

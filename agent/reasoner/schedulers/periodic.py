@@ -28,7 +28,7 @@ class EcotEvery(Scheduler):
         self._cached: dict[str, list[int]] = {}
         self._count = 0
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         self._cached, self._count = {}, 0
 
     @staticmethod

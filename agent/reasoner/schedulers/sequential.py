@@ -66,7 +66,7 @@ class EcotEveryK(Scheduler):
         self._high: dict[str, list[int]] = {}
         self._count = 0
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         self._high, self._count = {}, 0
 
     def _step(self, ctx: Ctx):
@@ -90,7 +90,7 @@ class EcotAsync(Scheduler):
         self._worker: threading.Thread | None = None
         self._epoch = 0
 
-    def reset(self) -> None:
+    def _forget(self) -> None:
         with self._lock:
             self._high, self._epoch = {}, self._epoch + 1
 
