@@ -70,7 +70,7 @@ def test_the_run_config_checks_its_range():
         PolicyConfig(stage_confirm_steps=0)
 
 
-@pytest.mark.parametrize("mode", ["ecot", "fast", "fast-async"])
+@pytest.mark.parametrize("mode", ["ecot", "ecot-async", "fast", "fast-async"])
 def test_schedulers_write_the_held_step_and_forget_it_at_reset(mode, tmp_path, monkeypatch):
     """The head's picks scripted as a two-frame cycle (approach, grasp); with a 2-frame hold
     every frame's SUBTASK stays at the approach, its reason with it, marked as held; at reset

@@ -7,6 +7,7 @@ the engine's prefix cache serves the shared part.
 
 from __future__ import annotations
 
+import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -99,22 +100,29 @@ class Ctx:
         self.written_by = {tag: "heads" for tag in self.written}
         self._openings: dict[str, list[int]] = {}  # each tag's opening as last asked for
         self._staged = False
+        # ecot-async's background refresh runs its steps on the same frame's Ctx: the stage
+        # is written once per frame (the episode's StageHold counts frames) whichever comes first.
+        self._stage_lock = threading.Lock()
 
     def write_stage(self, steps: Steps) -> None:
         """With a stage head (models/stage.py): SUBTASK REASONING and SUBTASK become written
         steps of this frame once `steps` (this trace so far, or the cached one) hold a PLAN.
         Called before each step is asked for; the first PLAN seen decides."""
-        if self.policy.stage is None or self._staged:
+        if self.policy.stage is None:
             return
         plan = next((c for t, c in steps if t == ecot.PLAN), None)
         if plan is None:
             return
-        self._staged = True
-        hold = self.s.stage_hold
-        hold.last_held = False
-        by = {False: "stage head", True: "stage head, held"}
-        for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio, hold).items():
-            self.written[tag], self.written_by[tag] = ids, by[hold.last_held]
+        with self._stage_lock:
+            if self._staged:
+                return
+            self._staged = True
+            hold = self.s.stage_hold
+            hold.last_held = False
+            by = {False: "stage head", True: "stage head, held"}
+            for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio,
+                                                  hold).items():
+                self.written[tag], self.written_by[tag] = ids, by[hold.last_held]
 
     def opening_for(self, tag: str, steps: Steps) -> list[int]:
         """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or
