@@ -160,6 +160,10 @@ class PolicyConfig:
     # filter; `auto`: `hold` for a position-only checkpoint (config.json "position_only": a twin
     # policy trained on `--no-turn` demonstrations), else `policy` (agent/reasoner/orientation.py).
     rotation: Literal["auto", "policy", "hold"] = "auto"
+    # Reasoner: the action's hand. `policy`: as decoded; `move`: as the trace's MOVE names it
+    # where it names it ("close gripper" / "open gripper"), else as decoded
+    # (agent/reasoner/handmove.py).
+    hand: Literal["policy", "move"] = "policy"
 
     def __post_init__(self):
         from .reasoner.schedulers import SCHEDULERS  # the explicit registry; no torch

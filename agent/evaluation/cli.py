@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy.stage_confirm_steps for every mode: frames in a row the stage "
                         "head must pick a new plan step on before SUBTASK moves to it "
                         "(default: the base config's)")
+    p.add_argument("--hand", choices=("policy", "move"), default=EvalSettings.hand,
+                   help="policy.hand for every mode: `move` sets the action's hand as the "
+                        "trace's MOVE names it (default: the base config's)")
     p.add_argument("--seed", type=int, default=EvalSettings.seed)
     p.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 2) // 4),
                    help="jobs at once (each is 4 worker processes)")
@@ -76,6 +79,7 @@ def run(args) -> int:
                      max_duration_s=args.max_duration_s, seed=args.seed,
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
                      settle_s=args.settle_s, stage_confirm_steps=args.stage_confirm_steps,
+                     hand=args.hand,
                      logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]

@@ -58,6 +58,11 @@ class Reasoner:
                                             None if proprio is None else tuple(proprio)))
         return to_delta(self.policy, d.action_ids), d
 
+    def step_text(self, decision, tag: str) -> str | None:
+        """The text of `tag`'s step in the trace the decision's action was conditioned on."""
+        ids = dict(decision.steps).get(tag)
+        return None if ids is None else self.policy.decode(ids).strip()
+
     def policy_text(self, decision) -> str:
         """The trace text of a decision (the reasoning the action was conditioned on)."""
         from .schedulers.base import steps_text

@@ -26,7 +26,9 @@ import time
 
 from ..bus.messages import Action, ExecutorStatus, Frame, Instruction, Trace, now_ns
 from ..worker import WorkerContext, run_worker
+from . import ecot
 from .frames import Latest, to_rgb224
+from .handmove import hand_from_move
 from .orientation import held, holds
 from .proprio import StateHistory, proprio_from
 
@@ -46,6 +48,8 @@ class PolicyLoop:
     def __init__(self, ctx: WorkerContext, reasoner):
         self.ctx, self.reasoner = ctx, reasoner
         self.hold = holds(ctx.cfg.policy.rotation, reasoner.position_only)
+        self.hand_from_move = ctx.cfg.policy.hand == "move"
+        self.hands_set = 0  # actions whose hand MOVE changed
         self.frames, self.instruction = Latest(), Latest()
         self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
         self.frame_wait_s = 1.5 / ctx.cfg.camera.fps
@@ -162,6 +166,9 @@ class PolicyLoop:
         delta, d = self.reasoner.decide(rgb, instr.text, self._t, proprio)
         if self.hold:
             delta = held(delta, self._orientation_now())
+        if self.hand_from_move:
+            decoded, delta = delta, hand_from_move(delta, self.reasoner.step_text(d, ecot.MOVE))
+            self.hands_set += decoded[6] != delta[6]
         self._t += 1
         t_ready, t_ready_wall = now_ns()
         self.last_ready_ns = t_ready
@@ -209,6 +216,8 @@ def body(ctx: WorkerContext) -> None:
             log.info("policy: the hand's orientation is held (policy.rotation %s%s)",
                      ctx.cfg.policy.rotation, ", a position-only checkpoint"
                      if reasoner.position_only else "")
+        if loop.hand_from_move:
+            log.info("policy: the hand follows the trace's MOVE where it names it (policy.hand move)")
         loop.start()
         ctx.ready()
         while not ctx.stopping.wait(0.2):
@@ -216,9 +225,9 @@ def body(ctx: WorkerContext) -> None:
         loop.join(timeout_s=30)
         log.info("policy: stopped (%d actions, %d stale frames skipped, %d frames dropped, "
                  "%d errors, %d frames without an arm state, %d unusable arm states, %d held "
-                 "actions without a recent orientation)",
+                 "actions without a recent orientation, %d hands set by MOVE)",
                  loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors,
-                 loop.no_arm_state, loop.bad_arm_state, loop.no_orientation)
+                 loop.no_arm_state, loop.bad_arm_state, loop.no_orientation, loop.hands_set)
     finally:
         reasoner.close()
 
