@@ -118,11 +118,10 @@ class Ctx:
                 return
             self._staged = True
             hold = self.s.stage_hold
-            hold.last_held = False
-            by = {False: "stage head", True: "stage head, held"}
             for tag, ids in self.policy.stage_ids(self.layout, plan, self.obs.proprio,
                                                   hold).items():
-                self.written[tag], self.written_by[tag] = ids, by[hold.last_held]
+                self.written[tag] = ids
+                self.written_by[tag] = "stage head, held" if hold.last_held else "stage head"
 
     def opening_for(self, tag: str, steps: Steps) -> list[int]:
         """The opening of `tag`'s request when it follows `steps`: the heads' (`opening`), or
