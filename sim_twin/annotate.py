@@ -108,8 +108,12 @@ def describe_move(move_vec) -> str:
     return ", ".join(parts) if parts else "stop"
 
 
-def move_vector(labels: np.ndarray, t: int) -> np.ndarray:
-    """ECoT's `classify_movement` over the next MOVE_WINDOW labelled actions from step t."""
+def move_vector(labels: np.ndarray, t: int, step_hand: bool = False) -> np.ndarray:
+    """ECoT's `classify_movement` over the next MOVE_WINDOW labelled actions from step t.
+    `step_hand` (the recorder's --step-hand-labels): the hand's word is the change that step t's
+    own action makes, not the window's; ECoT's window names a close on the two steps before the
+    action closes, so those steps pair "close gripper" with an open hand (docs/training.md,
+    session 40) and a policy learns that the action's hand need not follow MOVE's."""
     window = labels[t:t + MOVE_WINDOW]
     diff = np.zeros(7)
     diff[:6] = window[:, :6].sum(axis=0)
@@ -117,7 +121,7 @@ def move_vector(labels: np.ndarray, t: int) -> np.ndarray:
     if l1 > 3 * MOVE_THRESHOLD_M:
         diff[:3] *= 3 * MOVE_THRESHOLD_M / l1
     before = labels[t - 1, 6] if t > 0 else 1.0  # the hand starts open
-    diff[6] = window[-1, 6] - before
+    diff[6] = (window[0, 6] if step_hand else window[-1, 6]) - before
     thresholds = np.r_[[MOVE_THRESHOLD_M] * 3, [ROTATE_THRESHOLD_RAD] * 3, 0.5]
     return (1 * (diff > thresholds) - 1 * (diff < -thresholds)).astype(int)
 
@@ -131,11 +135,14 @@ class Labeler:
     """The labels of one episode's steps (one string per step, the ACTION text excluded)."""
 
     def __init__(self, episode, camera: Camera, target_phrase: str = "",
-                 hover_m: float | None = None):
+                 hover_m: float | None = None, step_hand: bool = False):
         """`hover_m` (the expert's ExpertParams.hover_m; the recorder's `--hover-labels`):
         while approaching, MOVE REASONING names "below" only while the TCP is above that height
-        over the object (`_approach_delta`); None: the object's own side, as twin-v2's data."""
+        over the object (`_approach_delta`); None: the object's own side, as twin-v2's data.
+        `step_hand` (the recorder's `--step-hand-labels`): MOVE names the hand as `move_vector`'s
+        `step_hand`; False: over ECoT's window, as twin-v2's data."""
         self.episode, self.camera, self.hover_m = episode, camera, hover_m
+        self.step_hand = step_hand
         names = episode.names
         first = episode.stages[0].object
         self.noun = {b: names.get(b, spec(b).name()) for b in names}
@@ -166,7 +173,7 @@ class Labeler:
             else:
                 px = pixels[idx]
             points = [int(round(float(v))) for p in px for v in np.clip(p, 0, LABEL_PX - 1)]
-            move = describe_move(move_vector(labels, t))
+            move = describe_move(move_vector(labels, t, self.step_hand))
             out.append(ecot.format_trace(self._steps(r, move, points)))
         return out
 

@@ -52,12 +52,13 @@ class RecordJob:
     noise_kind: str = "bursts"  # rollout.NOISE_KINDS
     down_first: bool = False  # the expert's ExpertParams.down_first
     hover_labels: bool = False  # annotate.Labeler's hover_m: the expert's hover height
+    step_hand_labels: bool = False  # annotate.Labeler's step_hand: MOVE's hand from this step
 
 
 def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
               noise_fraction: float = 0.3, turn: bool = True,
               noise_kind: str = "bursts", down_first: bool = False,
-              hover_labels: bool = False) -> list[RecordJob]:
+              hover_labels: bool = False, step_hand_labels: bool = False) -> list[RecordJob]:
     """`episodes` per suite, interleaved across suites (so a partial run covers all of them)."""
     suites = resolve_suites(suite_name)
     jobs = []
@@ -65,7 +66,8 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
         for s in suites:
             noise = bool(np.random.default_rng(seed0 + i).random() < noise_fraction)
             jobs.append(RecordJob(len(jobs), s.name, s.tasks[i % len(s.tasks)].name, seed0 + i,
-                                  noise, turn, noise_kind, down_first, hover_labels))
+                                  noise, turn, noise_kind, down_first, hover_labels,
+                                  step_hand_labels))
     return jobs
 
 
@@ -165,7 +167,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     ep = sim.episode
     camera = Camera(ep.camera_pos_m, ep.camera_look_at_m, CAMERA_FOVY_DEG, w.width, w.height)
     labeler = Labeler(ep, camera, task.extra.get("target", ""),
-                      hover_m=expert.params.hover_m if job.hover_labels else None)
+                      hover_m=expert.params.hover_m if job.hover_labels else None,
+                      step_hand=job.step_hand_labels)
 
     def oracle(step, state, label) -> str:
         """The expert's trace for the state reached (MOVE from this label alone)."""
@@ -199,6 +202,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
         extra={"suite": job.suite, "noise": noisy, "turn": job.turn,
                **({"down_first": True} if job.down_first else {}),
                **({"hover_labels": True} if job.hover_labels else {}),
+               **({"step_hand_labels": True} if job.step_hand_labels else {}),
                **({"noise_kind": job.noise_kind} if noisy else {}),
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
@@ -225,19 +229,20 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
            seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
            physics_hz: int = PHYSICS_HZ, policy=None, turn: bool = True,
            noise_kind: str = "bursts", down_first: bool = False,
-           hover_labels: bool = False) -> dict:
+           hover_labels: bool = False, step_hand_labels: bool = False) -> dict:
     """Records (or resumes recording) the dataset at `out`; returns the throughput report.
     `policy` (a `relabel.PolicySpec`): the episodes are that policy's rollouts, relabelled by the
     expert (DAgger), instead of the expert's demonstrations. `turn`, `down_first`: those of
     ExpertParams. `hover_labels`: MOVE REASONING's vertical side while approaching is the hover
-    point's (`annotate.Labeler`'s `hover_m`).
+    point's (`annotate.Labeler`'s `hover_m`). `step_hand_labels`: MOVE names the hand that each
+    step's own action sets (`annotate.Labeler`'s `step_hand`).
     `noise_kind`: the noise of the `noise_fraction` episodes (`rollout.NOISE_KINDS`)."""
     from .rollout import NOISE_KINDS
     from .tasks import get_task
     if noise_kind not in NOISE_KINDS:
         raise ValueError(f"noise kind {noise_kind!r}: choose one of {sorted(NOISE_KINDS)}")
     jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn, noise_kind, down_first,
-                     hover_labels)
+                     hover_labels, step_hand_labels)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions,
                            policy_reasoning=policy is not None)
@@ -340,10 +345,12 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=480)
     from agent.commands.twin_cmd import add_policy_arguments
     add_policy_arguments(parser)
-    from agent.commands.twin_cmd import DOWN_FIRST_HELP, HOVER_LABELS_HELP, NO_TURN_HELP
+    from agent.commands.twin_cmd import (DOWN_FIRST_HELP, HOVER_LABELS_HELP, NO_TURN_HELP,
+                                         STEP_HAND_LABELS_HELP)
     parser.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     parser.add_argument("--down-first", action="store_true", help=DOWN_FIRST_HELP)
     parser.add_argument("--hover-labels", action="store_true", help=HOVER_LABELS_HELP)
+    parser.add_argument("--step-hand-labels", action="store_true", help=STEP_HAND_LABELS_HELP)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -356,7 +363,7 @@ def main(argv=None) -> int:
                     noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
                     physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
                     noise_kind=args.noise_kind, down_first=args.down_first,
-                    hover_labels=args.hover_labels)
+                    hover_labels=args.hover_labels, step_hand_labels=args.step_hand_labels)
     print(json.dumps(report))
     return 0
 

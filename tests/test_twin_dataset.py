@@ -98,6 +98,21 @@ def test_move_primitives_are_ecots():
     assert move_vector(labels, 0)[6] == -1
 
 
+def test_step_hand_labels_name_the_hand_only_where_the_action_changes_it():
+    """`step_hand` (the recorder's --step-hand-labels): "close gripper" only on the step whose
+    own action closes, and "open gripper" only where it opens; ECoT's window names the close
+    from two steps before it (the pairing of "close gripper" with an open hand)."""
+    labels = np.zeros((8, 7))
+    labels[:, 2] = -0.03
+    labels[:, 6] = [1, 1, 1, 0, 0, 0, 1, 1]  # closes at step 3, opens at step 6
+    window = [move_vector(labels, t)[6] for t in range(8)]
+    step = [move_vector(labels, t, step_hand=True)[6] for t in range(8)]
+    assert window == [0, -1, -1, -1, 1, 1, 1, 0]
+    assert step == [0, 0, 0, -1, 0, 0, 1, 0]
+    assert [list(move_vector(labels, t, True)[:6]) for t in range(8)] == \
+        [list(move_vector(labels, t)[:6]) for t in range(8)]  # the motion is ECoT's either way
+
+
 def test_camera_projects_its_look_at_point_to_the_image_centre():
     cam = Camera((1.2, 0.0, 0.75), (0.45, 0.0, 0.22), 65.0, 640, 480)
     assert np.allclose(cam.project([[0.45, 0.0, 0.22]]), [[128, 128]], atol=1e-6)
@@ -275,6 +290,29 @@ def test_a_down_first_recording_says_so_and_its_labels_go_straight_down_first(tm
     label = np.array(dataset.read_table(dataset.episode_paths(out)[0], ["action"])["action"])
     assert np.abs(label[:3, :2]).max() < 1e-6 and (label[:3, 2] < 0).all()
     assert np.abs(label[:, :2]).max() > 0.01  # and then it goes over the object
+
+
+def test_a_step_hand_recording_names_the_hand_where_its_action_changes_it(tmp_path):
+    """`--step-hand-labels` reaches the labeller: the metadata names it, MOVE has a hand word
+    exactly on the steps whose labelled action opens or closes the hand, and the episode closes
+    at least once (a grasp)."""
+    from sim_twin.record import record
+    from sim_twin.serve import choose_gl
+    choose_gl()
+    out = tmp_path / "hand"
+    report = record("twin-object", 1, str(out), workers=1, width=W, height=H,
+                    noise_fraction=0.0, seed0=11, progress=False, turn=False,
+                    step_hand_labels=True)
+    assert report["episodes_written"] == 1
+    meta = json.loads((out / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    assert meta["step_hand_labels"] is True
+    t = dataset.read_table(dataset.episode_paths(out)[0], ["action", "reasoning"])
+    hand = np.array(t["action"])[:, 6] > 0.5
+    changed = hand != np.r_[True, hand[:-1]]  # the hand starts open
+    moves = [ecot.parse_trace(text).get(ecot.MOVE) for text in t["reasoning"]]
+    assert [("close gripper" in m) for m in moves] == list(changed & ~hand)
+    assert [("open gripper" in m) for m in moves] == list(changed & hand)
+    assert (changed & ~hand).sum() >= 1
 
 
 def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):

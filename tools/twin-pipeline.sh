@@ -5,7 +5,10 @@
 # Its DATA_DIR/dec/export, from session 29's run, is twin-v2. Session 31's stages, not in the
 # default ones: `record-hover` records the same episodes (but descent-b75) with the recorder's
 # --hover-labels (sim_twin/annotate.py), and `finetune` starts from twin-v2 and fits its decoder
-# and heads to them, into DATA_DIR/dec3/export.
+# and heads to them, into DATA_DIR/dec3/export. Session 41's: `record-hand` records
+# twin-v2's sets (but descent-b75) with --step-hand-labels (MOVE names the hand only on the step
+# whose action changes it), and `finetune-hand` fits the shipped twin-v2's decoder and heads to
+# them (its tower frozen), into DATA_DIR/dec5/export.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
@@ -18,7 +21,7 @@
 # into it (session 28's loop: stages up to `relation`) into DATA_DIR/$LOOP_OUT. Figures land
 # in DATA_DIR/*.json, *.txt and DATA_DIR/pipeline.log.
 # Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2),
-# LOOP_OUT (dec-cl).
+# LOOP_OUT (dec-cl), FINETUNE_STEPS (finetune-hand's, 500).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -26,9 +29,11 @@ D=${1:?usage: tools/twin-pipeline.sh DATA_DIR [record|tower|decoder|relation|sta
 shift
 STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
-  case $stage in record|tower|decoder|relation|stage|check|loop|record-hover|finetune) ;;
+  case $stage in
+    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand)
+      ;;
     *) echo "unknown stage '$stage' (record tower decoder relation stage check loop" \
-            "record-hover finetune)" >&2
+            "record-hover finetune record-hand finetune-hand)" >&2
        exit 2 ;;
   esac
 done
@@ -85,6 +90,8 @@ twin_v2() { from_history twin-v2 68d48d5; }
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
 TESTS3="$D/descentw-testh,$D/downfirst-testh"
+TRAIN5="$D/descent-b25s,$D/downfirst-a15s,$D/downfirst-a35s"  # finetune-hand's
+TESTS5="$D/descentw-tests,$D/downfirst-tests"
 TESTS="$D/descentw-test,$D/downfirst-test"
 CKPT="$D/dec/export"
 
@@ -139,6 +146,27 @@ for stage in $STAGES; do
         --test "$TESTS3" --no-progress >>"$LOG" 2>&1
       python -m agent.training.stage --data "$TRAIN3" --checkpoint "$D/dec3/export" \
         --test "$TESTS3" --no-progress >"$D/stage-fit-dec3.json" 2>>"$LOG"
+      ;;
+    record-hand)  # record's sets (but descent-b75) with MOVE's hand from each step's own action
+      record descentw-tests --episodes 3 --seed 90000 --noise 1.0 --noise-kind descent-wide \
+        --step-hand-labels
+      record downfirst-tests --episodes 3 --seed 91000 --down-first --step-hand-labels
+      record descent-b25s --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
+        --step-hand-labels
+      record downfirst-a15s --episodes 15 --seed 80000 --down-first --step-hand-labels
+      record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
+      ;;
+    finetune-hand)  # the shipped twin-v2's decoder on them (its tower frozen), then the heads
+      train dec5 --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2" \
+        --steps "${FINETUNE_STEPS:-500}" --init-from agent/reasoner/checkpoints/twin-v2 \
+        --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
+        --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
+        --relation-weight 5 --side-flip 0.5 --side-flip-full
+      say "relation and stage heads into $D/dec5/export"
+      python -m agent.training.relation --data "$TRAIN5" --checkpoint "$D/dec5/export" \
+        --test "$TESTS5" --no-progress >>"$LOG" 2>&1
+      python -m agent.training.stage --data "$TRAIN5" --checkpoint "$D/dec5/export" \
+        --test "$TESTS5" --no-progress >"$D/stage-fit-dec5.json" 2>>"$LOG"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"

@@ -48,6 +48,7 @@ def add_commands(sub) -> None:
     rec.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     rec.add_argument("--down-first", action="store_true", help=DOWN_FIRST_HELP)
     rec.add_argument("--hover-labels", action="store_true", help=HOVER_LABELS_HELP)
+    rec.add_argument("--step-hand-labels", action="store_true", help=STEP_HAND_LABELS_HELP)
     rec.add_argument("--no-progress", action="store_true")
     add_policy_arguments(rec)
     rec.set_defaults(func=_record)
@@ -74,6 +75,10 @@ DOWN_FIRST_HELP = ("the expert approaches down first: straight down to the hover
 HOVER_LABELS_HELP = ("while approaching, MOVE REASONING names \"below\" only while the TCP is "
                      "above the expert's hover height over the object, not the object's own side "
                      "(sim_twin.annotate.Labeler's hover_m; twin-v2's data is without it)")
+STEP_HAND_LABELS_HELP = ("MOVE names \"close gripper\" / \"open gripper\" only on the step whose own "
+                         "action changes the hand, not on the two before it as ECoT's window "
+                         "does (sim_twin.annotate.move_vector's step_hand; twin-v2's data is "
+                         "without it)")
 
 
 def add_noise_kind_argument(parser) -> None:
@@ -172,7 +177,8 @@ def _record(args) -> int:
         args.suite, args.episodes, args.out, args.workers, args.width, args.height,
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
         physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
-        noise_kind=args.noise_kind, down_first=args.down_first, hover_labels=args.hover_labels)
+        noise_kind=args.noise_kind, down_first=args.down_first, hover_labels=args.hover_labels,
+        step_hand_labels=args.step_hand_labels)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "
