@@ -8,7 +8,7 @@
 # and heads to them, into DATA_DIR/dec3/export. Session 41's: `record-hand` records
 # twin-v2's sets (but descent-b75) with --step-hand-labels (MOVE names the hand only on the step
 # whose action changes it), and `finetune-hand` fits the shipped twin-v2's decoder and heads to
-# them (its tower frozen), into DATA_DIR/dec5/export.
+# them (its tower frozen), into DATA_DIR/dech/export.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
@@ -90,8 +90,8 @@ twin_v2() { from_history twin-v2 68d48d5; }
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
 TESTS3="$D/descentw-testh,$D/downfirst-testh"
-TRAIN5="$D/descent-b25s,$D/downfirst-a15s,$D/downfirst-a35s"  # finetune-hand's
-TESTS5="$D/descentw-tests,$D/downfirst-tests"
+TRAINH="$D/descent-b25s,$D/downfirst-a15s,$D/downfirst-a35s"  # finetune-hand's
+TESTSH="$D/descentw-tests,$D/downfirst-tests"
 TESTS="$D/descentw-test,$D/downfirst-test"
 CKPT="$D/dec/export"
 
@@ -157,16 +157,16 @@ for stage in $STAGES; do
       record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
       ;;
     finetune-hand)  # the shipped twin-v2's decoder on them (its tower frozen), then the heads
-      train dec5 --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2" \
+      train dech --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2" \
         --steps "${FINETUNE_STEPS:-500}" --init-from agent/reasoner/checkpoints/twin-v2 \
         --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
         --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
         --relation-weight 5 --side-flip 0.5 --side-flip-full
-      say "relation and stage heads into $D/dec5/export"
-      python -m agent.training.relation --data "$TRAIN5" --checkpoint "$D/dec5/export" \
-        --test "$TESTS5" --no-progress >>"$LOG" 2>&1
-      python -m agent.training.stage --data "$TRAIN5" --checkpoint "$D/dec5/export" \
-        --test "$TESTS5" --no-progress >"$D/stage-fit-dec5.json" 2>>"$LOG"
+      say "relation and stage heads into $D/dech/export"
+      python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/dech/export" \
+        --test "$TESTSH" --no-progress >>"$LOG" 2>&1
+      python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/dech/export" \
+        --test "$TESTSH" --no-progress >"$D/stage-fit-dech.json" 2>>"$LOG"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
