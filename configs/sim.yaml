@@ -23,7 +23,7 @@ twin:
   # own default is 0.5 m/s^2); configure the real node the same (docs/runbook.md).
   budget_accel_mps2: 1.5
 policy:
-  # The shipped twin ECoT policy (agent/reasoner/checkpoints/twin-v2, its MODEL_CARD.md) in
+  # The shipped twin ECoT policy (agent/reasoner/checkpoints/twin-v3, its MODEL_CARD.md) in
   # Fast ECoT's asynchronous mode; `--policy expert` runs the twin's scripted expert instead.
   kind: reasoner
   model: twin

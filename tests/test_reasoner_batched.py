@@ -33,7 +33,7 @@ def engine(policy):
 
 def _prompts(policy, n):
     rng = np.random.default_rng(0)
-    # twin-v2 takes the arm's state with each image: its training data's mean, a neutral one
+    # twin-v3 takes the arm's state with each image: its training data's mean, a neutral one
     img = policy.encode_image(rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
                               policy.proprio_mean or None)
     base = policy.prefix_ids("put the red cube in the bowl", img)

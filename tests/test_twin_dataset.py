@@ -371,7 +371,7 @@ def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
     from agent.reasoner.checkpoints import SHIPPED_TWIN
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
     from sim_twin.relabel import PolicySpec, decide_forced
-    # The decoder writes every step (no heads), on the arm's mean state (twin-v2 takes it).
+    # The decoder writes every step (no heads), on the arm's mean state (twin-v3 takes it).
     reasoner = build_reasoner(ReasonerSpec(model=str(SHIPPED_TWIN), mode="ecot",
                                            layout_heads=False))
     frame, instruction = synthetic(1)[0], "put the red cube in the bowl"

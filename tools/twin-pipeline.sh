@@ -7,8 +7,8 @@
 # --hover-labels (sim_twin/annotate.py), and `finetune` starts from twin-v2 and fits its decoder
 # and heads to them, into DATA_DIR/dec3/export. Session 41's: `record-hand` records
 # twin-v2's sets (but descent-b75) with --step-hand-labels (MOVE names the hand only on the step
-# whose action changes it), and `finetune-hand` fits the shipped twin-v2's decoder and heads to
-# them (its tower frozen), into DATA_DIR/dech/export.
+# whose action changes it), and `finetune-hand` fits twin-v2's decoder and heads to them (its
+# tower frozen), into DATA_DIR/dech/export: twin-v3.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
@@ -72,10 +72,11 @@ train() {
   touch "$D/$run/done"
 }
 
-# from_history NAME COMMIT: the checkpoint agent/reasoner/checkpoints/NAME as COMMIT has it,
-# out of this repository's own history (no download), into DATA_DIR/NAME; prints its path.
+# from_history NAME COMMIT [DIR]: the checkpoint agent/reasoner/checkpoints/NAME as COMMIT has
+# it, out of this repository's own history (no download), into DATA_DIR/DIR (default NAME);
+# prints its path.
 from_history() {
-  local name=$1 commit=$2 dir="$D/$1"
+  local name=$1 commit=$2 dir="$D/${3:-$1}"
   if [ ! -f "$dir/agent/reasoner/checkpoints/$name/config.json" ]; then
     rm -rf "$dir" && mkdir -p "$dir"
     git archive "$commit" "agent/reasoner/checkpoints/$name" | tar -x -C "$dir"
@@ -86,6 +87,8 @@ from_history() {
 # tree; `finetune` starts from twin-v2 as committed before session 31.
 twin_v1() { from_history twin-v1 f863741; }
 twin_v2() { from_history twin-v2 68d48d5; }
+# twin-v2 as last shipped (with "position_only"), which twin-v3 replaced in the tree.
+twin_v2_last() { from_history twin-v2 2811b090e4df92c305ca68b81fcfa66c6f5f38fb twin-v2-last; }
 
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
@@ -156,9 +159,9 @@ for stage in $STAGES; do
       record downfirst-a15s --episodes 15 --seed 80000 --down-first --step-hand-labels
       record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
       ;;
-    finetune-hand)  # the shipped twin-v2's decoder on them (its tower frozen), then the heads
+    finetune-hand)  # twin-v2's decoder on them (its tower frozen), then the heads: twin-v3
       train dech --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2" \
-        --steps "${FINETUNE_STEPS:-500}" --init-from agent/reasoner/checkpoints/twin-v2 \
+        --steps "${FINETUNE_STEPS:-500}" --init-from "$(twin_v2_last)" \
         --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
         --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
         --relation-weight 5 --side-flip 0.5 --side-flip-full
