@@ -77,8 +77,8 @@ HOVER_LABELS_HELP = ("while approaching, MOVE REASONING names \"below\" only whi
                      "(sim_twin.annotate.Labeler's hover_m; twin-v2's data is without it)")
 STEP_HAND_LABELS_HELP = ("MOVE names \"close gripper\" / \"open gripper\" only on the step whose own "
                          "action changes the hand, not on the two before it as ECoT's window "
-                         "does (sim_twin.annotate.move_vector's step_hand; twin-v2's data is "
-                         "without it)")
+                         "does (sim_twin.annotate.move_vector's step_hand; twin-v3's data has it, "
+                         "twin-v2's not)")
 
 
 def add_noise_kind_argument(parser) -> None:
