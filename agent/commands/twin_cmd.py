@@ -75,10 +75,10 @@ DOWN_FIRST_HELP = ("the expert approaches down first: straight down to the hover
 HOVER_LABELS_HELP = ("while approaching, MOVE REASONING names \"below\" only while the TCP is "
                      "above the expert's hover height over the object, not the object's own side "
                      "(sim_twin.annotate.Labeler's hover_m; twin-v2's data is without it)")
-STEP_HAND_LABELS_HELP = ("MOVE names \"close gripper\" / \"open gripper\" only on the step whose own "
-                         "action changes the hand, not on the two before it as ECoT's window "
-                         "does (sim_twin.annotate.move_vector's step_hand; twin-v3's data has it, "
-                         "twin-v2's not)")
+STEP_HAND_LABELS_HELP = ("MOVE names \"close gripper\" / \"open gripper\" only on the step "
+                         "whose own action changes the hand, not on the two before it as ECoT's "
+                         "window does (sim_twin.annotate.move_vector's step_hand; twin-v3's data "
+                         "has it, twin-v2's not)")
 
 
 def add_noise_kind_argument(parser) -> None:
