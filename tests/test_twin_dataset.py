@@ -366,7 +366,9 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
 def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
     """`--force-upto`: the given trace's steps up to the tag go into the prompt as the training
     data tokenises them, the model writes the later steps one by one and then the action; the
-    model's own greedy trace, given back whole, gives its own greedy action."""
+    model's own greedy trace, given back whole, gives its own greedy action (on a frame whose
+    trace tokenises back to the ids the model wrote: on synthetic frames the decoder's text is
+    often digit runs that do not)."""
     from agent.reasoner.benchframes import synthetic
     from agent.reasoner.checkpoints import SHIPPED_TWIN
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
@@ -374,9 +376,20 @@ def test_forced_reasoning_is_the_given_trace_up_to_the_tag():
     # The decoder writes every step (no heads), on the arm's mean state (twin-v3 takes it).
     reasoner = build_reasoner(ReasonerSpec(model=str(SHIPPED_TWIN), mode="ecot",
                                            layout_heads=False))
-    frame, instruction = synthetic(1)[0], "put the red cube in the bowl"
-    state = reasoner.policy.proprio_mean or None
-    own, decision = reasoner.decide(frame, instruction, 0, state)
+    instruction, state = "put the red cube in the bowl", reasoner.policy.proprio_mean or None
+    tok = reasoner.policy.tokenizer
+
+    def round_trips(decision) -> bool:
+        given = ecot.parse_trace(reasoner.policy_text(decision))
+        return all(tok.encode(" " + (given.get(tag) or ""), add_special_tokens=False) == list(ids)
+                   for tag, ids in decision.steps)
+
+    for frame in synthetic(6):
+        own, decision = reasoner.decide(frame, instruction, 0, state)
+        if round_trips(decision):
+            break
+    else:
+        pytest.fail("no synthetic frame's greedy trace tokenises back to its own ids")
     own_text = reasoner.policy_text(decision)
     engine, prompts = reasoner.scheduler.engine, []
     real_generate = engine.generate
