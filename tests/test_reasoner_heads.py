@@ -163,7 +163,8 @@ def test_one_point_checkpoint_takes_the_whole_gripper_step_from_the_heads(mode, 
         eng.close()
 
 
-@pytest.mark.parametrize("mode", ["ecot", "ecot-5step", "fast", "fast-async", "fast-exact"])
+@pytest.mark.parametrize("mode", ["ecot", "ecot-5step", "fast", "fast-async", "fast-exact",
+                                  "fast-tail", "fast-async-tail"])
 def test_a_relation_head_opens_move_reasoning_in_every_mode(mode, policy, monkeypatch):
     """With a relation head (models/relation.py) MOVE REASONING starts with its opening for
     the SUBTASK its request follows, in every mode; the decoder goes on from it (no request
@@ -216,7 +217,7 @@ def test_without_a_relation_head_move_reasoning_has_no_opening(policy):
 
 
 @pytest.mark.parametrize("mode", ["ecot", "ecot-5step", "ecot-async", "fast", "fast-async",
-                                  "fast-exact"])
+                                  "fast-exact", "fast-tail", "fast-async-tail"])
 def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monkeypatch):
     """With a stage head (models/stage.py) SUBTASK REASONING and SUBTASK are written steps of
     every frame once the trace (or the cached one) holds a PLAN: no request for them, every

@@ -151,6 +151,58 @@ def test_fast_async_action_has_priority_until_the_refresh_waited_too_long(engine
     sched.reset()
 
 
+def test_the_tail_splits_after_the_last_high_level_step():
+    from agent.reasoner.schedulers.tail import split_order
+    head, tail = split_order(ecot.BRIDGE_ORDER[:-1])
+    assert tail == (ecot.MOVE_REASONING, ecot.MOVE, ecot.GRIPPER)
+    assert head + tail == ecot.BRIDGE_ORDER[:-1] and head[-1] == ecot.SUBTASK
+    assert split_order((ecot.VISIBLE, ecot.MOVE)) == ((), (ecot.VISIBLE, ecot.MOVE))
+
+
+@pytest.mark.parametrize("mode", ["fast-tail", "fast-async-tail"])
+def test_tail_modes_decode_the_tail_on_this_frame_before_the_action(mode, engine):
+    """After the first step the tail (MOVE REASONING, MOVE, GRIPPER in Bridge's order) and the
+    action are what `ecot` decodes on this frame given the head the step reused; the head is
+    refreshed beside them (`fast-tail`, on the previous trace) or after the action returns
+    (`fast-async-tail`, on this frame, the tail and action first as priority requests)."""
+    from agent.reasoner.schedulers.base import Ctx
+    from agent.reasoner.schedulers.sequential import run_action, run_steps
+    from agent.reasoner.schedulers.tail import split_order
+    head_tags, tail_tags = split_order(ecot.BRIDGE_ORDER[:-1])
+    sched = make_scheduler(mode, engine, SHORT)
+    fs = frames(3)
+    first = sched.step(Observation(fs[0], INSTRUCTION, 0))
+    assert [s.tag for s in first.stats] == list(ecot.BRIDGE_ORDER)  # sequential bootstrap
+    for t in (1, 2):
+        obs = Observation(fs[t], INSTRUCTION, t)
+        with spied(engine) as calls:
+            d = sched.step(obs)
+            if hasattr(sched, "drain"):
+                sched.drain()
+        head = [(tag, c) for tag, c in d.steps if tag in head_tags]
+        ref_steps = run_steps(Ctx(sched, obs), ecot.BRIDGE_ORDER[:-1], [], [], keep=dict(head))
+        ref_action = run_action(Ctx(sched, obs), ref_steps, [])
+        assert d.steps == ref_steps and d.action_ids == ref_action
+        asked = [r for c in calls for r in c]
+        tail = [r for r in asked if r.tag in tail_tags + (ecot.ACTION,)]
+        assert [r.tag for r in tail] == list(tail_tags) + [ecot.ACTION]  # one each, in order
+        assert sorted(r.tag for r in asked if r not in tail) == sorted(head_tags)  # the refresh
+        # The action's prompt holds the step's trace: this frame's MOVE just before ACTION's tag.
+        ctx = Ctx(sched, obs)  # (its image placeholders are its own: compared past the prefix)
+        want = ctx.ids_upto(d.steps + [(ecot.ACTION, [])], ecot.ACTION)[len(ctx.prefix):]
+        assert list(tail[-1].prompt_ids[len(ctx.prefix):]) == want
+        if mode == "fast-async-tail":
+            assert all(r.priority for r in tail) and not any(r.priority for r in asked
+                                                             if r not in tail)
+            assert [s.tag for s in d.stats] == list(tail_tags) + [ecot.ACTION]
+            if t == 2:  # the head refreshed on frame 1 is the one this step read
+                assert head != [(tag, c) for tag, c in first.steps if tag in head_tags]
+        else:
+            assert [s.tag for s in d.stats] == list(ecot.BRIDGE_ORDER)
+    sched.close()
+    sched.reset()
+
+
 def test_static_batching_same_tokens_more_work(engine, ckpt):
     static = make_engine("transformers-static", engine.policy)
     try:

@@ -70,7 +70,8 @@ def test_the_run_config_checks_its_range():
         PolicyConfig(stage_confirm_steps=0)
 
 
-@pytest.mark.parametrize("mode", ["ecot", "ecot-async", "fast", "fast-async"])
+@pytest.mark.parametrize("mode", ["ecot", "ecot-async", "fast", "fast-async", "fast-tail",
+                                  "fast-async-tail"])
 def test_schedulers_write_the_held_step_and_forget_it_at_reset(mode, tmp_path, monkeypatch):
     """The head's picks scripted as a two-frame cycle (approach, grasp); with a 2-frame hold
     every frame's SUBTASK stays at the approach, its reason with it, marked as held; at reset
@@ -111,10 +112,12 @@ def test_schedulers_write_the_held_step_and_forget_it_at_reset(mode, tmp_path, m
         fs = frames(6)
         got = [step(t, f) for t, f in enumerate(fs[:4])]
         assert [s for s, _ in got] == [p.decode(p.content_ids(move)).strip()] * 4
-        # fast-async's foreground steps report the action's stats only (the first, sequential
-        # step all of them); the trace's SUBTASK above is the held one all the same.
+        # fast-async's foreground steps report the action's stats only (fast-async-tail's the
+        # tail's and the action's; the first, sequential step all of them); the trace's SUBTASK
+        # above is the held one all the same.
         want = ["stage head", "stage head, held", "stage head", "stage head, held"]
-        assert [b for _, b in got if b] == (want[:1] if mode == "fast-async" else want)
+        async_ = mode in ("fast-async", "fast-async-tail")
+        assert [b for _, b in got if b] == (want[:1] if async_ else want)
         assert sched.stage_hold.held_frames == 2
         sched.reset()
         assert step(0, fs[4]) == (p.decode(p.content_ids(grasp)).strip(), "stage head")

@@ -1,6 +1,7 @@
 """The modes, by name: an explicit registry (each entry gets a smoke test).
 
     ecot  ecot-5step  ecot-async  ecot-quant  fast  fast-async  fast-exact
+    fast-tail  fast-async-tail  (Fast ECoT, the low-level tail decoded on the frame: tail.py)
     ecot-every-5-2  ecot-every-5-3  ecot-every-5-5  ecot-every-inf-inf  (Table 4's ablation)
 """
 
@@ -11,6 +12,7 @@ from .exact import FastExact
 from .fast import Fast, FastAsync
 from .periodic import PERIODIC
 from .sequential import Ecot, EcotAsync, EcotEveryK, EcotQuant
+from .tail import FastAsyncTail, FastTail
 
 SCHEDULERS: dict[str, type[Scheduler]] = {
     "ecot": Ecot,
@@ -20,6 +22,8 @@ SCHEDULERS: dict[str, type[Scheduler]] = {
     "fast": Fast,
     "fast-async": FastAsync,
     "fast-exact": FastExact,
+    "fast-tail": FastTail,
+    "fast-async-tail": FastAsyncTail,
     **PERIODIC,
 }
 

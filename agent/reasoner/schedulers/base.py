@@ -148,11 +148,12 @@ class Ctx:
             ids += self.tag_ids(t) + self.written.get(t, content)
         return ids + self.tag_ids(tag) + self.opening_for(tag, steps)
 
-    def request(self, ids: list[int], tag: str) -> GenRequest:
+    def request(self, ids: list[int], tag: str, priority: bool = False) -> GenRequest:
         if self.s.budget is not None:  # forced length: exactly this many tokens
-            return GenRequest(tuple(ids), self.s.budget.length(tag, self.obs.t), (), tag)
+            return GenRequest(tuple(ids), self.s.budget.length(tag, self.obs.t), (), tag,
+                              priority)
         stops = (self.policy.eos_id,) if tag == ecot.ACTION else self.policy.stop_ids()
-        return GenRequest(tuple(ids), NATURAL_CAP_TOKENS[tag], stops, tag)
+        return GenRequest(tuple(ids), NATURAL_CAP_TOKENS[tag], stops, tag, priority)
 
     def content(self, result: GenResult, tag: str = "") -> list[int]:
         """The step's content ids: its opening (the heads' or the relation head's, as its

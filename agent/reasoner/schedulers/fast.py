@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import replace
 
 from .. import ecot
 from ..engines.base import GenRequest
@@ -26,10 +25,8 @@ from .sequential import run_action, run_steps
 
 def fan_out(ctx: Ctx, prev: Steps, tags, priority: bool = False) -> list:
     """Submits one request per tag (each conditioned on `prev` up to it); returns the futures."""
-    reqs = [ctx.request(ctx.ids_upto(prev + [(ecot.ACTION, [])], tag), tag) for tag in tags]
-    if priority:
-        reqs = [replace(r, priority=True) for r in reqs]
-    return ctx.s.engine.submit(reqs)
+    return ctx.s.engine.submit([ctx.request(ctx.ids_upto(prev + [(ecot.ACTION, [])], tag), tag,
+                                            priority) for tag in tags])
 
 
 def warm_prefix(ctx: Ctx, prev: Steps) -> None:
@@ -102,6 +99,7 @@ class FastAsync(Scheduler):
         # Submit the reasoning refresh right after the action returns (its prompts then hit the
         # action prompt's cached blocks) rather than together with it (Algorithm 2 as written).
         self.action_first = action_first
+        self.refreshed = self.order  # the tags a refresh asks for (but the heads' written ones)
         self._lock = threading.Lock()
         self._cache: Steps = []
         self._inflight = 0
@@ -127,7 +125,7 @@ class FastAsync(Scheduler):
         """Starts the N reasoning requests on this frame unless a refresh is in flight."""
         if not idle:
             return
-        tags = [t for t in self.order if t not in ctx.written]  # the heads' need no request
+        tags = [t for t in self.refreshed if t not in ctx.written]  # the heads' need no request
         with self._lock:
             self._inflight, self._refresh_t0 = len(tags), time.monotonic()
             if epoch == self._epoch:

@@ -14,8 +14,10 @@ from .. import ecot
 from .base import Ctx, Scheduler, Steps, action_of
 
 
-def run_steps(ctx: Ctx, tags, steps: Steps, stats: list, keep: dict | None = None) -> Steps:
-    """Generates `tags` in order after `steps`; a tag in `keep` reuses that content instead."""
+def run_steps(ctx: Ctx, tags, steps: Steps, stats: list, keep: dict | None = None,
+              priority: bool = False) -> Steps:
+    """Generates `tags` in order after `steps`; a tag in `keep` reuses that content instead.
+    `priority` requests go before others on the batched engine (GenRequest.priority)."""
     steps = list(steps)
     for tag in tags:
         ctx.write_stage(steps)
@@ -26,16 +28,16 @@ def run_steps(ctx: Ctx, tags, steps: Steps, stats: list, keep: dict | None = Non
         if keep is not None and tag in keep:
             steps.append((tag, keep[tag]))
             continue
-        res = ctx.s.engine.generate([ctx.request(ctx.ids_upto(steps, tag), tag)])[0]
+        res = ctx.s.engine.generate([ctx.request(ctx.ids_upto(steps, tag), tag, priority)])[0]
         content = ctx.content(res, tag)
         steps.append((tag, content))
         stats.append(ctx.stats(tag, res, content))
     return steps
 
 
-def run_action(ctx: Ctx, steps: Steps, stats: list) -> list[int]:
-    res = ctx.s.engine.generate([ctx.request(ctx.ids_upto(steps + [(ecot.ACTION, [])], ecot.ACTION),
-                                             ecot.ACTION)])[0]
+def run_action(ctx: Ctx, steps: Steps, stats: list, priority: bool = False) -> list[int]:
+    ids = ctx.ids_upto(steps + [(ecot.ACTION, [])], ecot.ACTION)
+    res = ctx.s.engine.generate([ctx.request(ids, ecot.ACTION, priority)])[0]
     stats.append(ctx.stats(ecot.ACTION, res, res.ids))
     return action_of(ctx.policy, res.ids)
 
