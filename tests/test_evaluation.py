@@ -108,10 +108,12 @@ def test_summary_and_report(tmp_path):
     counted = _result("fast", "twin-goal", [False, True], [500])
     counted["episodes"][0].update(steps=100, actions_applied=60, actions_late=30)
     counted["episodes"][1].update(steps=50, actions_applied=50, actions_late=0)
+    counted["follows_move"] = {"steps": 40, "followed": 30, "rate": 0.75}
+    more = _result("fast", "twin-object", [True], [400, 600])
+    more["follows_move"] = {"steps": 60, "followed": 60, "rate": 1.0}
     results = [_result("ecot", "twin-object", [True, False], [900, 1100]), counted,
                _result("ecot", "twin-goal", [True, True], [1000]),
-               _result("ecot", "twin-ood", [False], [1000]),
-               _result("fast", "twin-object", [True], [400, 600])]
+               _result("ecot", "twin-ood", [False], [1000]), more]
     modes = summarize(results, "table1")
     assert modes["ecot"]["suites"]["twin-object"]["success_rate"] == 0.5
     assert modes["ecot"]["success_rate"] == pytest.approx(0.75)  # mean over main suites, no OOD
@@ -124,10 +126,11 @@ def test_summary_and_report(tmp_path):
                "ablation_skipped": {"ecot-every-5-2": "not registered"}, "faithfulness": af}
     path = write_report(tmp_path, summary, {"ood": True, "ablation_suite": "twin-object"})
     text = path.read_text()
-    assert "| ecot | 50 | 100 | 75 | 0 | 1000 ± 71 | – |" in text  # results without counts
+    assert "| ecot | 50 | 100 | 75 | 0 | 1000 ± 71 | – | – |" in text  # results without counts
+    assert modes["fast"]["follows_move"] == {"steps": 100, "rate": 0.9}  # pooled over the steps
     assert modes["fast"]["actions"] == {"published": 150, "applied_rate": 0.7333,
                                         "late_rate": 0.2}
-    assert "| fast | 100 | 50 | 75 | – | 500 ± 82 | 73 / 20 |" in text
+    assert "| fast | 100 | 50 | 75 | – | 500 ± 82 | 73 / 20 | 90 |" in text
     assert "| 5 | 1 | `ecot-5step` | 100 |" in text and "not run: not registered" in text
     assert (tmp_path / "table1.png").exists() and (tmp_path / "faithfulness.png").exists()
     assert json.loads((tmp_path / "summary.json").read_text())["modes"]["fast"]["success_rate"] == 0.75
@@ -199,6 +202,8 @@ def test_one_episode_through_the_full_agent(tmp_path):
     (result,) = (tmp_path / "report" / "jobs").glob("*/result.json")
     (episode,) = json.loads(result.read_text())["episodes"]
     assert episode["end_reason"] == "step limit" and 6 <= episode["steps"] <= 9
+    # Read off the job's own MCAP (the random model's MOVE may name no motion: 0 steps).
+    assert set(json.loads(result.read_text())["follows_move"]) == {"steps", "followed", "rate"}
     # Late: the steps that took longer than the 1.5 s TTL (the first one can, warming up; the
     # step's time leaves out the frame's age at its start, under ~0.2 s). The on-time ones are
     # applied, but for the last (cut by the end of the episode) or one captured before the arm.

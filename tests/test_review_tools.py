@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -28,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int = 40,
-           twin_states: tuple = ()) -> Path:
+           twin_states: tuple = (), move=None) -> Path:
+    """A synthetic run's recording; `move(k)`: the MOVE text of the k-th trace (1-based)."""
     q = DropQueue()
     settings = LoggerSettings(dir=str(tmp_path), drain_s=0.0, chunk_bytes=64_000)
     rec = Recorder(settings, KEYS.root, {"robot": "panda1"}, drops=q.drops_snapshot,
@@ -46,6 +48,11 @@ def record(tmp_path: Path, name: str = "ep", infer_ms: float = 40.0, steps: int 
         send(*run.frame())
         if i % 2 == 0:
             a, t = run.action_and_trace()
+            if move is not None:
+                k = t[1].action_seq
+                t = (t[0], replace(t[1], text=" ".join(
+                    f"{st['tag']} {move(k) if st['tag'] == 'MOVE:' else st['text']}"
+                    for st in t[1].steps)))
             send(*a)
             send(*t)
             time.sleep(0.002)
@@ -92,6 +99,21 @@ def test_summary_json_has_counts_latency_reasoning_and_safety(recording, capsys)
     assert r["prefix_cache_hit_rate"] == pytest.approx(9 * 280 / sum(300 + 12 * i
                                                                       for i in range(9)), abs=1e-3)
     assert s["episodes"][0]["outcome"] == "success" and s["dropped_total"] == 0
+
+
+def test_summary_says_how_often_the_action_follows_its_move(tmp_path, capsys):
+    """The synthetic actions go down 2 mm (under the 3 mm counted) with the hand open: a MOVE
+    "move down" is not followed, "open gripper" is, "stop" is not counted."""
+    def move(k):
+        return "stop" if k % 5 == 0 else "move down" if k % 2 else "open gripper"
+
+    path = record(tmp_path, move=move)
+    code, out = review(str(path), "--json", capsys=capsys)
+    assert code == 0
+    assert json.loads(out)["reasoning"]["follows_move"] == {"steps": 16, "followed": 8,
+                                                            "rate": 0.5}
+    code, out = review(str(path), capsys=capsys)
+    assert "action follows its MOVE: 8 of the 16 steps whose MOVE names a motion (50 %)" in out
 
 
 def _twin_state(i: int, ee, cube, bowl, name: str = "ep"):

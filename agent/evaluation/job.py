@@ -11,6 +11,18 @@ import threading
 import time
 
 
+def _follows(run_dir) -> dict | None:
+    """Action follows MOVE over the run's MCAPs (None with the logger off); a recording that
+    cannot be read costs the figure, never the job's results."""
+    from agent.review.follows import follows_in
+    try:
+        return follows_in(run_dir)
+    except Exception as e:  # noqa: BLE001 - the episodes' results are what matters here
+        logging.getLogger("eval-job").warning("action follows MOVE: %s unreadable (%s)",
+                                              run_dir, e)
+        return None
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--config", required=True)
@@ -37,6 +49,7 @@ def main(argv=None) -> int:
     try:
         results, run_dir = run_agent(cfg, stopping=stopping, on_trace=on_trace)
         out.update(episodes=[r.to_json() for r in results], run_dir=str(run_dir), error=None)
+        out["follows_move"] = _follows(run_dir)
     except RunError as e:
         out.update(episodes=[], run_dir=None, error=str(e))
     with lock:

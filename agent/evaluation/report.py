@@ -25,7 +25,7 @@ def summarize(results: list[dict], group: str) -> dict:
     out: dict[str, dict] = {}
     for r in (r for r in results if r["group"] == group):
         m = out.setdefault(r["mode"], {"suites": {}, "_eps": {}, "_ms": [], "_act": [],
-                                       "errors": [], "label": r.get("label", ""),
+                                       "_fm": [], "errors": [], "label": r.get("label", ""),
                                        "reused": False})
         m["reused"] |= bool(r.get("reused"))  # Table 1's runs, counted again in the ablation
         m["_eps"].setdefault(r["suite"], []).extend(r["episodes"])
@@ -33,10 +33,15 @@ def summarize(results: list[dict], group: str) -> dict:
         m["_act"].extend(
             (int(e.get("steps", 0)), int(e["actions_applied"]), int(e.get("actions_late", 0)))
             for e in r["episodes"] if "actions_applied" in e)
+        if r.get("follows_move"):
+            m["_fm"].append(r["follows_move"])
         if r.get("error"):
             m["errors"].append(f"{r['task']}: {r['error']}")
     for m in out.values():
-        eps, ms, act = m.pop("_eps"), m.pop("_ms"), m.pop("_act")
+        eps, ms, act, fm = m.pop("_eps"), m.pop("_ms"), m.pop("_act"), m.pop("_fm")
+        n = sum(f["steps"] for f in fm)
+        m["follows_move"] = ({"steps": n, "rate": round(sum(f["followed"] for f in fm) / n, 4)}
+                             if n else None)
         published = sum(a[0] for a in act)
         m["actions"] = ({"published": published,
                          "applied_rate": round(sum(a[1] for a in act) / published, 4),
@@ -71,16 +76,21 @@ def table1_md(modes: dict, ood: bool) -> str:
     suites = [s for s in MAIN_SUITES if any(s in m["suites"] for m in modes.values())]
     head = ["Method"] + [f"{s} SR (%)" for s in suites] + ["Average SR (%)"]
     head += (["OOD SR (%)"] if ood else []) + ["Latency per step (ms)",
-                                               "Actions applied / late (%)"]
+                                               "Actions applied / late (%)",
+                                               "Action follows MOVE (%)"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for mode, m in modes.items():
         cells = [mode] + [_pct(m["suites"].get(s, {}).get("success_rate")) for s in suites]
         cells += [_pct(m["success_rate"])] + ([_pct(m.get("ood_success_rate"))] if ood else [])
-        rows.append("| " + " | ".join(cells + [_lat(m), _applied(m)]) + " |")
+        fm = m.get("follows_move")
+        rows.append("| " + " | ".join(cells + [_lat(m), _applied(m),
+                                               _pct(fm["rate"] if fm else None)]) + " |")
     n = {s: max((m["suites"].get(s, {}).get("episodes", 0) for m in modes.values()), default=0)
          for s in suites}
     return "\n".join(rows) + "\n\nEpisodes per suite and mode: " + \
-        ", ".join(f"{s} {n[s]}" for s in suites) + "\n"
+        ", ".join(f"{s} {n[s]}" for s in suites) + ". Action follows MOVE: the share of the " \
+        "steps whose MOVE names a motion on which the action made it (agent/review/follows.py; " \
+        "from the MCAPs, – without them).\n"
 
 
 def table4_md(ablation: dict, skipped: dict[str, str]) -> str:

@@ -15,6 +15,7 @@ import json
 from collections import Counter, defaultdict
 
 from ..logger.stats import percentile
+from .follows import follows_move
 from .reader import Scan, recordings, scan
 from .twin import twin_episode
 
@@ -90,7 +91,7 @@ def _drops(s: Scan) -> tuple[dict, dict]:
     return (stats[-1][1].get("drops", {}) if stats else {}), {}
 
 
-def _reasoning(traces: list[dict]) -> dict:
+def _reasoning(traces: list[dict], actions: list[dict]) -> dict:
     modes = Counter(t.get("mode", "") for t in traces)
     generated, processed, hits, per_tag = [], 0, 0, defaultdict(list)
     for t in traces:
@@ -103,7 +104,8 @@ def _reasoning(traces: list[dict]) -> dict:
     return {"traces": len(traces), "modes": dict(modes),
             "tokens_per_step": dist(generated),
             "prefix_cache_hit_rate": round(hits / processed, 4) if processed else None,
-            "ms_per_tag": {k: round(sum(v) / len(v), 3) for k, v in per_tag.items()}}
+            "ms_per_tag": {k: round(sum(v) / len(v), 3) for k, v in per_tag.items()},
+            "follows_move": follows_move(traces, actions)}
 
 
 def summarize(target) -> dict:
@@ -114,13 +116,14 @@ def summarize(target) -> dict:
 def summarize_scans(scans: list[Scan]) -> dict:
     topics, drops, malformed = Counter(), Counter(), Counter()
     safety, clamps, lat = Counter(), Counter(), {k: [] for k in STAGES}
-    traces, episodes = [], []
+    traces, episodes, all_actions = [], [], []
     for eid, parts in sorted(_episodes(scans).items()):
         row = _episode_row(eid, parts)
         twin = twin_episode([o for s in parts for _, o in s.of("/twin/state")])
         episodes.append(dict(row, twin=twin) if twin is not None else row)
         actions = [o for s in parts for _, o in s.of("/policy/action")]
         commands = [o for s in parts for _, o in s.of("/executor/command")]
+        all_actions += actions
         for stage, xs in latency_samples(actions, commands).items():
             lat[stage] += [ms for _, ms in xs]
         for s in parts:
@@ -143,7 +146,7 @@ def summarize_scans(scans: list[Scan]) -> dict:
         "drops": dict(drops), "dropped_total": sum(drops.values()),
         "malformed": dict(malformed),
         "latency_ms": {k: dist(v) for k, v in lat.items()},
-        "reasoning": _reasoning(traces),
+        "reasoning": _reasoning(traces, all_actions),
         "safety_events": dict(safety),
         "clamps": dict(clamps),
     }
@@ -187,6 +190,10 @@ def render(s: dict) -> str:
     lines += ["", f"reasoning: {r['traces']} traces, modes {r['modes'] or '-'}; tokens per step "
                   f"{'p50 %.0f, mean %.1f' % (tps['p50'], tps['mean']) if tps.get('n') else '-'};"
                   f" prefix-cache hit rate {'%.1f %%' % (100 * hit) if hit is not None else '-'}"]
+    fm = r["follows_move"]
+    lines.append("action follows its MOVE: " + (
+        f"{fm['followed']} of the {fm['steps']} steps whose MOVE names a motion "
+        f"({100 * fm['rate']:.0f} %)" if fm["steps"] else "no step's MOVE names a motion"))
     lines.append("safety events: " + (", ".join(f"{k} {v}" for k, v in
                                                 sorted(s["safety_events"].items())) or "none")
                  + ("; clamps: " + ", ".join(f"{k} {v}" for k, v in s["clamps"].items())
