@@ -29,6 +29,21 @@ def fan_out(ctx: Ctx, prev: Steps, tags, priority: bool = False) -> list:
                                             priority) for tag in tags])
 
 
+def gathered(ctx: Ctx, tags, got: dict, stats: list) -> Steps:
+    """The steps of `tags` from the answers `got` ({tag: GenResult}), the heads' written steps
+    of this frame in place; each step's stats appended to `stats`."""
+    steps: Steps = []
+    for tag in tags:
+        if tag in ctx.written:
+            steps.append((tag, ctx.written[tag]))
+            stats.append(ctx.written_stats(tag))
+            continue
+        content = ctx.content(got[tag], tag)
+        steps.append((tag, content))
+        stats.append(ctx.stats(tag, got[tag], content))
+    return steps
+
+
 def warm_prefix(ctx: Ctx, prev: Steps) -> None:
     """Prefills the ACTION prompt, of which every other request's prompt is a prefix, so that
     the N+1 requests hit its cached blocks instead of each prefilling the shared context
@@ -68,16 +83,7 @@ class Fast(Scheduler):
                     warm_prefix(ctx, self._prev)
                 futs = fan_out(ctx, self._prev, tags)
             results = [f.result() for f in futs]  # synchronise
-            got = dict(zip(asked, results))
-            steps = []
-            for tag in self.order:
-                if tag in ctx.written:
-                    steps.append((tag, ctx.written[tag]))
-                    stats.append(ctx.written_stats(tag))
-                    continue
-                content = ctx.content(got[tag], tag)
-                steps.append((tag, content))
-                stats.append(ctx.stats(tag, got[tag], content))
+            steps = gathered(ctx, self.order, dict(zip(asked, results)), stats)
             stats.append(ctx.stats(ecot.ACTION, results[-1], results[-1].ids))
             action = action_of(self.policy, results[-1].ids)
         self._prev = steps
@@ -133,17 +139,27 @@ class FastAsync(Scheduler):
         for tag, fut in zip(tags, fan_out(ctx, cache, tags)):
             fut.add_done_callback(lambda f, tag=tag: self._update(tag, ctx, epoch, f))
 
-    def _step(self, ctx: Ctx):
-        stats: list = []
+    def _state(self, ctx: Ctx) -> tuple[Steps, int, bool, bool]:
+        """(cache, epoch, idle, patient): R^c as now, no refresh in flight, the action may be
+        a priority request; the stage (with a stage head) written from the cache."""
         with self._lock:
             cache, epoch, idle = list(self._cache), self._epoch, self._inflight == 0
             patient = idle or time.monotonic() - self._refresh_t0 < REFRESH_PATIENCE_S
         ctx.write_stage(cache)
-        if not cache:  # first step of an episode: the sequential trace fills R^c
-            steps = run_steps(ctx, self.order, [], stats)
-            with self._lock:
-                self._cache = list(steps)
-            return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
+        return cache, epoch, idle, patient
+
+    def _bootstrap(self, ctx: Ctx, stats: list):
+        """An episode's first step (no cache): the sequential trace, which fills R^c."""
+        steps = run_steps(ctx, self.order, [], stats)
+        with self._lock:
+            self._cache = [(t, c) for t, c in steps if t in self.refreshed]
+        return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
+
+    def _step(self, ctx: Ctx):
+        stats: list = []
+        cache, epoch, idle, patient = self._state(ctx)
+        if not cache:
+            return self._bootstrap(ctx, stats)
         # The action first: the refresh's rows wait while it decodes (on the batched engine),
         # unless the refresh has waited too long already.
         action_fut = fan_out(ctx, cache, [ecot.ACTION], priority=patient)[0]

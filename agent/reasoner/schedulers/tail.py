@@ -16,11 +16,9 @@ in the background on the current frame, one refresh at most in flight (`fast-asy
 
 from __future__ import annotations
 
-import time
-
 from .. import ecot
 from .base import Ctx, Scheduler, Steps
-from .fast import REFRESH_PATIENCE_S, FastAsync, fan_out
+from .fast import FastAsync, fan_out, gathered
 from .sequential import run_action, run_steps
 
 
@@ -56,16 +54,7 @@ class FastTail(Scheduler):
         steps = run_steps(ctx, self.tail, ctx.with_written(self._prev), tail_stats)
         action = run_action(ctx, steps, tail_stats)
         got = dict(zip(asked, (f.result() for f in futs)))  # synchronise
-        head: Steps = []
-        for tag, _ in self._prev:
-            if tag in ctx.written:
-                head.append((tag, ctx.written[tag]))
-                stats.append(ctx.written_stats(tag))
-                continue
-            content = ctx.content(got[tag], tag)
-            head.append((tag, content))
-            stats.append(ctx.stats(tag, got[tag], content))
-        self._prev = head
+        self._prev = gathered(ctx, [t for t, _ in self._prev], got, stats)
         # The trace is the one the action read: the head it was given and this frame's tail.
         return action, steps, stats + tail_stats, {}
 
@@ -80,15 +69,9 @@ class FastAsyncTail(FastAsync):
 
     def _step(self, ctx: Ctx):
         stats: list = []
-        with self._lock:
-            cache, epoch, idle = list(self._cache), self._epoch, self._inflight == 0
-            patient = idle or time.monotonic() - self._refresh_t0 < REFRESH_PATIENCE_S
-        ctx.write_stage(cache)
+        cache, epoch, idle, patient = self._state(ctx)
         if not cache:  # first step of an episode: the sequential trace fills the head's cache
-            steps = run_steps(ctx, self.order, [], stats)
-            with self._lock:
-                self._cache = [(t, c) for t, c in steps if t in self.head]
-            return run_action(ctx, steps, stats), steps, stats, {"refreshing": False}
+            return self._bootstrap(ctx, stats)
         # The tail and the action first (the refresh's rows wait, unless it has waited too
         # long), then the head's refresh on this frame: its prompts are prefixes of theirs.
         steps = run_steps(ctx, self.tail, ctx.with_written(cache), stats, priority=patient)
