@@ -48,13 +48,13 @@ class FastTail(Scheduler):
             self._prev = [(t, c) for t, c in steps if t in self.head]
             return run_action(ctx, steps, stats), steps, stats, {}
         ctx.write_stage(self._prev)
-        asked = [t for t, _ in self._prev if t not in ctx.written]
+        asked = [t for t in self.head if t not in ctx.written]
         futs = fan_out(ctx, self._prev, asked)  # the head's refresh, beside the tail
         tail_stats: list = []
         steps = run_steps(ctx, self.tail, ctx.with_written(self._prev), tail_stats)
         action = run_action(ctx, steps, tail_stats)
         got = dict(zip(asked, (f.result() for f in futs)))  # synchronise
-        self._prev = gathered(ctx, [t for t, _ in self._prev], got, stats)
+        self._prev = gathered(ctx, self.head, got, stats)
         # The trace is the one the action read: the head it was given and this frame's tail.
         return action, steps, stats + tail_stats, {}
 
