@@ -8,10 +8,14 @@
 # and heads to them, into DATA_DIR/dec3/export. Session 41's: `record-hand` records
 # twin-v2's sets (but descent-b75) with --step-hand-labels (MOVE names the hand only on the step
 # whose action changes it), and `finetune-hand` fits twin-v2's decoder and heads to them (its
-# tower frozen), into DATA_DIR/dech/export: twin-v3.
+# tower frozen), into DATA_DIR/dech/export: twin-v3. Session 43's: `record-dagger` records the
+# shipped twin-v3's own rollouts under `ecot` (the expert's action executed on 30 % of the
+# steps), relabelled by the expert with --step-hand-labels, and `finetune-dagger` fits twin-v3's
+# decoder and heads to record-hand's sets with the rollouts added, into DATA_DIR/decd/export.
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
+#   tools/twin-pipeline.sh DATA_DIR record-hand record-dagger finetune-dagger
 #
 # The recordings and training runs skip what is already done (a recording moves into place only
 # when complete, a training run resumes from its state.pt), so after a crash or a restart with the
@@ -21,7 +25,8 @@
 # into it (session 28's loop: stages up to `relation`) into DATA_DIR/$LOOP_OUT. Figures land
 # in DATA_DIR/*.json, *.txt and DATA_DIR/pipeline.log.
 # Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2),
-# LOOP_OUT (dec-cl), FINETUNE_STEPS (finetune-hand's, 500).
+# LOOP_OUT (dec-cl), FINETUNE_STEPS (finetune-hand's and finetune-dagger's, 500),
+# DAGGER_EPISODES (record-dagger's, a suite: 8).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -30,10 +35,10 @@ shift
 STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
   case $stage in
-    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand)
+    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand|record-dagger|finetune-dagger)
       ;;
     *) echo "unknown stage '$stage' (record tower decoder relation stage check loop" \
-            "record-hover finetune record-hand finetune-hand)" >&2
+            "record-hover finetune record-hand finetune-hand record-dagger finetune-dagger)" >&2
        exit 2 ;;
   esac
 done
@@ -96,6 +101,7 @@ TESTS3="$D/descentw-testh,$D/downfirst-testh"
 TRAINH="$D/descent-b25s,$D/downfirst-a15s,$D/downfirst-a35s"  # finetune-hand's
 TESTSH="$D/descentw-tests,$D/downfirst-tests"
 TESTS="$D/descentw-test,$D/downfirst-test"
+TWIN_V3=agent/reasoner/checkpoints/twin-v3  # the shipped checkpoint
 CKPT="$D/dec/export"
 
 for stage in $STAGES; do
@@ -170,6 +176,22 @@ for stage in $STAGES; do
         --test "$TESTSH" --no-progress >>"$LOG" 2>&1
       python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/dech/export" \
         --test "$TESTSH" --no-progress >"$D/stage-fit-dech.json" 2>>"$LOG"
+      ;;
+    record-dagger)  # twin-v3's rollouts under ecot, relabelled by the expert (DAgger)
+      record dagger-v3 --episodes "${DAGGER_EPISODES:-8}" --seed 60000 --policy "$TWIN_V3" \
+        --policy-mode ecot --expert-prob 0.3 --stage-s 20 --step-hand-labels
+      ;;
+    finetune-dagger)  # twin-v3's decoder on record-hand's sets and the rollouts, then the heads
+      train decd --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*4" \
+        --steps "${FINETUNE_STEPS:-500}" --init-from "$TWIN_V3" \
+        --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
+        --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
+        --relation-weight 5 --side-flip 0.5 --side-flip-full
+      say "relation and stage heads into $D/decd/export"
+      python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/decd/export" \
+        --test "$TESTSH" --no-progress >>"$LOG" 2>&1
+      python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/decd/export" \
+        --test "$TESTSH" --no-progress >"$D/stage-fit-decd.json" 2>>"$LOG"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
