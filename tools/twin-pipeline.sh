@@ -11,11 +11,14 @@
 # tower frozen), into DATA_DIR/dech/export: twin-v3. Session 43's: `record-dagger` records the
 # shipped twin-v3's own rollouts under `ecot` (the expert's action executed on 30 % of the
 # steps), relabelled by the expert with --step-hand-labels, and `finetune-dagger` fits twin-v3's
-# decoder and heads to record-hand's sets with the rollouts added, into DATA_DIR/decd/export.
+# decoder and heads to record-hand's sets with the rollouts added, into DATA_DIR/decd/export;
+# `record-dagger2` and `finetune-dagger2` are the second round, decd's rollouts (16 a suite)
+# added, into DATA_DIR/decd2/export. `loop` scores LOOP_CKPT (default DATA_DIR/dec/export).
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
-#   tools/twin-pipeline.sh DATA_DIR record-hand record-dagger finetune-dagger
+#   tools/twin-pipeline.sh DATA_DIR record-hand record-dagger finetune-dagger record-dagger2 finetune-dagger2
+#   LOOP_EPISODES=10 LOOP_CKPT=DATA_DIR/decd2/export LOOP_OUT=loop-decd2 tools/twin-pipeline.sh DATA_DIR loop
 #
 # The recordings and training runs skip what is already done (a recording moves into place only
 # when complete, a training run resumes from its state.pt), so after a crash or a restart with the
@@ -35,10 +38,11 @@ shift
 STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
   case $stage in
-    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand|record-dagger|finetune-dagger)
+    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand|record-dagger|finetune-dagger|record-dagger2|finetune-dagger2)
       ;;
     *) echo "unknown stage '$stage' (record tower decoder relation stage check loop" \
-            "record-hover finetune record-hand finetune-hand record-dagger finetune-dagger)" >&2
+            "record-hover finetune record-hand finetune-hand record-dagger finetune-dagger record-dagger2" \
+            "finetune-dagger2)" >&2
        exit 2 ;;
   esac
 done
@@ -103,6 +107,22 @@ TESTSH="$D/descentw-tests,$D/downfirst-tests"
 TESTS="$D/descentw-test,$D/downfirst-test"
 TWIN_V3=agent/reasoner/checkpoints/twin-v3  # the shipped checkpoint
 CKPT="$D/dec/export"
+LOOP_CKPT=${LOOP_CKPT:-$CKPT}
+
+# finetune_hand RUN INIT DATA: INIT's decoder trained on DATA (its tower frozen; twin-v3's flags), then
+# the relation and stage heads refitted on record-hand's sets, into DATA_DIR/RUN/export.
+finetune_hand() {
+  local run=$1 init=$2 data=$3
+  train "$run" --data "$data" --steps "${FINETUNE_STEPS:-500}" --init-from "$init" \
+    --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
+    --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
+    --relation-weight 5 --side-flip 0.5 --side-flip-full
+  say "relation and stage heads into $D/$run/export"
+  python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/$run/export" \
+    --test "$TESTSH" --no-progress >>"$LOG" 2>&1
+  python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/$run/export" \
+    --test "$TESTSH" --no-progress >"$D/stage-fit-$run.json" 2>>"$LOG"
+}
 
 for stage in $STAGES; do
   case $stage in
@@ -166,32 +186,23 @@ for stage in $STAGES; do
       record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
       ;;
     finetune-hand)  # twin-v2's decoder on them (its tower frozen), then the heads: twin-v3
-      train dech --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2" \
-        --steps "${FINETUNE_STEPS:-500}" --init-from "$(twin_v2_last)" \
-        --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
-        --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
-        --relation-weight 5 --side-flip 0.5 --side-flip-full
-      say "relation and stage heads into $D/dech/export"
-      python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/dech/export" \
-        --test "$TESTSH" --no-progress >>"$LOG" 2>&1
-      python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/dech/export" \
-        --test "$TESTSH" --no-progress >"$D/stage-fit-dech.json" 2>>"$LOG"
+      finetune_hand dech "$(twin_v2_last)" "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2"
       ;;
     record-dagger)  # twin-v3's rollouts under ecot, relabelled by the expert (DAgger)
       record dagger-v3 --episodes "${DAGGER_EPISODES:-8}" --seed 60000 --policy "$TWIN_V3" \
         --policy-mode ecot --expert-prob 0.3 --stage-s 20 --step-hand-labels
       ;;
     finetune-dagger)  # twin-v3's decoder on record-hand's sets and the rollouts, then the heads
-      train decd --data "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*4" \
-        --steps "${FINETUNE_STEPS:-500}" --init-from "$TWIN_V3" \
-        --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
-        --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
-        --relation-weight 5 --side-flip 0.5 --side-flip-full
-      say "relation and stage heads into $D/decd/export"
-      python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/decd/export" \
-        --test "$TESTSH" --no-progress >>"$LOG" 2>&1
-      python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/decd/export" \
-        --test "$TESTSH" --no-progress >"$D/stage-fit-decd.json" 2>>"$LOG"
+      finetune_hand decd "$TWIN_V3" \
+        "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*4"
+      ;;
+    record-dagger2)  # decd's rollouts, as record-dagger's
+      record dagger-decd --episodes "${DAGGER2_EPISODES:-16}" --seed 61000 --policy "$D/decd/export" \
+        --policy-mode ecot --expert-prob 0.3 --stage-s 20 --step-hand-labels
+      ;;
+    finetune-dagger2)  # decd's decoder on both rounds' rollouts, then the heads
+      finetune_hand decd2 "$D/decd/export" \
+        "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*3,$D/dagger-decd*3"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
@@ -210,7 +221,7 @@ for stage in $STAGES; do
         rm -rf "$D/$LOOP_OUT.partial"
         say "closed loop: $LOOP_EPISODES episodes a suite"
         python -m sim_twin.record --suite all --episodes "$LOOP_EPISODES" --seed 30000 \
-          --out "$D/$LOOP_OUT.partial" --policy "$CKPT" --policy-mode ecot --expert-prob 0 \
+          --out "$D/$LOOP_OUT.partial" --policy "$LOOP_CKPT" --policy-mode ecot --expert-prob 0 \
           --workers "$WORKERS" --no-turn --no-progress >>"$LOG" 2>&1
         mv "$D/$LOOP_OUT.partial" "$D/$LOOP_OUT"
       fi
