@@ -28,8 +28,8 @@
 # into it (session 28's loop: stages up to `relation`) into DATA_DIR/$LOOP_OUT. Figures land
 # in DATA_DIR/*.json, *.txt and DATA_DIR/pipeline.log.
 # Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2),
-# LOOP_OUT (dec-cl), FINETUNE_STEPS (finetune-hand's and finetune-dagger's, 500),
-# DAGGER_EPISODES (record-dagger's, a suite: 8).
+# LOOP_OUT (dec-cl), LOOP_CKPT (DATA_DIR/dec/export), FINETUNE_STEPS (the finetune-* stages',
+# 500), DAGGER_EPISODES (record-dagger's, a suite: 8), DAGGER2_EPISODES (record-dagger2's: 16).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -109,8 +109,9 @@ TWIN_V3=agent/reasoner/checkpoints/twin-v3  # the shipped checkpoint
 CKPT="$D/dec/export"
 LOOP_CKPT=${LOOP_CKPT:-$CKPT}
 
-# finetune_hand RUN INIT DATA: INIT's decoder trained on DATA (its tower frozen; twin-v3's flags), then
-# the relation and stage heads refitted on record-hand's sets, into DATA_DIR/RUN/export.
+# finetune_hand RUN INIT DATA: INIT's decoder trained on DATA (its tower frozen; twin-v3's
+# flags), then the relation and stage heads refitted on record-hand's sets, into
+# DATA_DIR/RUN/export.
 finetune_hand() {
   local run=$1 init=$2 data=$3
   train "$run" --data "$data" --steps "${FINETUNE_STEPS:-500}" --init-from "$init" \
