@@ -125,6 +125,14 @@ finetune_hand() {
     --test "$TESTSH" --no-progress >"$D/stage-fit-$run.json" 2>>"$LOG"
 }
 
+# record_dagger NAME CKPT EPISODES SEED: CKPT's rollouts under ecot (the expert's action on 30 %
+# of the steps, 20 s a stage), every state relabelled by the expert with --step-hand-labels.
+record_dagger() {
+  record "$1" --episodes "$3" --seed "$4" --policy "$2" --policy-mode ecot --expert-prob 0.3 \
+    --stage-s 20 --step-hand-labels
+}
+MIXH="$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2"  # the finetune-* stages' base
+
 for stage in $STAGES; do
   case $stage in
     record)
@@ -187,23 +195,20 @@ for stage in $STAGES; do
       record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
       ;;
     finetune-hand)  # twin-v2's decoder on them (its tower frozen), then the heads: twin-v3
-      finetune_hand dech "$(twin_v2_last)" "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2"
+      finetune_hand dech "$(twin_v2_last)" "$MIXH"
       ;;
     record-dagger)  # twin-v3's rollouts under ecot, relabelled by the expert (DAgger)
-      record dagger-v3 --episodes "${DAGGER_EPISODES:-8}" --seed 60000 --policy "$TWIN_V3" \
-        --policy-mode ecot --expert-prob 0.3 --stage-s 20 --step-hand-labels
+      record_dagger dagger-v3 "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000
       ;;
     finetune-dagger)  # twin-v3's decoder on record-hand's sets and the rollouts, then the heads
-      finetune_hand decd "$TWIN_V3" \
-        "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*4"
+      finetune_hand decd "$TWIN_V3" "$MIXH,$D/dagger-v3*4"
       ;;
     record-dagger2)  # decd's rollouts, as record-dagger's
-      record dagger-decd --episodes "${DAGGER2_EPISODES:-16}" --seed 61000 --policy "$D/decd/export" \
-        --policy-mode ecot --expert-prob 0.3 --stage-s 20 --step-hand-labels
+      record_dagger dagger-decd "$D/decd/export" "${DAGGER2_EPISODES:-16}" 61000
       ;;
     finetune-dagger2)  # decd's decoder on both rounds' rollouts, then the heads
       finetune_hand decd2 "$D/decd/export" \
-        "$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2,$D/dagger-v3*3,$D/dagger-decd*3"
+        "$MIXH,$D/dagger-v3*3,$D/dagger-decd*3"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
