@@ -137,6 +137,11 @@ class PolicyConfig:
     # pick). Near a state boundary the head can flip between two steps every frame and their
     # actions undo each other (agent/reasoner/stagehold.py).
     stage_confirm_steps: int = 1
+    # Reasoner, a checkpoint with layout heads: a name the heads listed the same number of times
+    # on each of this many frames keeps that count while one of its objects is still seen, the
+    # hidden ones at their last boxes (the arm over one of two red cubes hides it; the traces
+    # list it). 0: each frame's heads as read (agent/reasoner/layoutmemory.py).
+    layout_memory_frames: int = 0
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"
     engine: Literal["transformers", "vllm"] = "transformers"
@@ -180,6 +185,10 @@ class PolicyConfig:
         from .reasoner.stagehold import MAX_CONFIRM_STEPS  # torch-free
         require(1 <= self.stage_confirm_steps <= MAX_CONFIRM_STEPS, "policy.stage_confirm_steps",
                 f"must be within 1..{MAX_CONFIRM_STEPS} frames (1: no hold)")
+        from .reasoner.layoutmemory import MAX_MEMORY_FRAMES  # torch-free
+        require(0 <= self.layout_memory_frames <= MAX_MEMORY_FRAMES,
+                "policy.layout_memory_frames",
+                f"must be within 0..{MAX_MEMORY_FRAMES} frames (0: off)")
 
 
 @dataclass(frozen=True)

@@ -208,6 +208,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                "perturbed_steps": result.perturbed_steps,
                **({"policy": w.policy.checkpoint, "policy_mode": w.policy.mode,
                    "policy_rotation": "held" if actor.hold else "policy",
+                   **({"layout_memory_frames": w.policy.layout_memory_frames}
+                      if w.policy.layout_memory_frames else {}),
                    "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
                    "success": result.success}
                   if actor is not None else {})})
@@ -327,7 +329,7 @@ def policy_spec(args):
     if args.policy_mode not in SCHEDULERS:
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
-                      args.force_upto, args.policy_rotation)
+                      args.force_upto, args.policy_rotation, args.layout_memory)
 
 
 def main(argv=None) -> int:

@@ -31,6 +31,8 @@ class PolicySpec:
     # The executed rotation, as the agent's `policy.rotation` (agent/reasoner/orientation.py):
     # `auto` holds the hand's orientation for a position-only checkpoint, as deployed.
     rotation: str = "auto"
+    # The agent's `policy.layout_memory_frames` (agent/reasoner/layoutmemory.py; 0: off).
+    layout_memory_frames: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
@@ -41,6 +43,10 @@ class PolicySpec:
         if self.rotation not in ROTATION_MODES:
             raise ValueError(f"--policy-rotation {self.rotation!r}: one of "
                              f"{', '.join(ROTATION_MODES)}")
+        from agent.reasoner.layoutmemory import MAX_MEMORY_FRAMES
+        if not 0 <= self.layout_memory_frames <= MAX_MEMORY_FRAMES:
+            raise ValueError(f"--layout-memory {self.layout_memory_frames}: must be within "
+                             f"0..{MAX_MEMORY_FRAMES} frames (0: off)")
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
@@ -52,7 +58,8 @@ def load_reasoner(spec: PolicySpec):
     torch's import of triton crashes once an EGL context is up."""
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
     return build_reasoner(ReasonerSpec(model=spec.checkpoint, engine="transformers",
-                                       mode=spec.mode))
+                                       mode=spec.mode,
+                                       layout_memory_frames=spec.layout_memory_frames))
 
 
 class PolicyActor:

@@ -114,6 +114,9 @@ def add_policy_arguments(parser) -> None:
                         choices=("auto", "policy", "hold"),
                         help="with --policy: the executed rotation, as the agent's "
                              "policy.rotation (auto: held for a position-only checkpoint)")
+    parser.add_argument("--layout-memory", type=int, default=PolicySpec.layout_memory_frames,
+                        metavar="FRAMES",
+                        help="with --policy: the agent's policy.layout_memory_frames (0: off)")
 
 
 def _twin_module(name: str):

@@ -14,6 +14,7 @@ import numpy as np
 
 from .actions import gripper_to_open01
 from .budget import Budget
+from .layoutmemory import LayoutMemory
 from .stagehold import StageHold
 
 log = logging.getLogger("ecot.reasoner")
@@ -30,6 +31,7 @@ class ReasonerSpec:
     force_budget: bool | None = None  # None: forced ECoT step lengths iff random weights
     layout_heads: bool = True   # a checkpoint's layout heads write VISIBLE OBJECTS (models/heads.py)
     stage_confirm_steps: int = 1  # frames the stage head's new step must hold (stagehold.py)
+    layout_memory_frames: int = 0  # the layout heads' objects kept across frames (layoutmemory.py)
 
     @property
     def dtype(self) -> str:
@@ -106,6 +108,7 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
         log.info("%s has random weights: forcing ECoT step lengths", policy.name)
     scheduler = make_scheduler(spec.mode, engine, Budget() if force else None)
     scheduler.stage_hold = StageHold(spec.stage_confirm_steps)
+    scheduler.layout_memory = LayoutMemory(spec.layout_memory_frames)
     return Reasoner(policy, engine, scheduler)
 
 
@@ -114,4 +117,5 @@ def spec_from_config(cfg) -> ReasonerSpec:
     return ReasonerSpec(model=p.model, engine=p.engine, mode=p.mode, device=p.device,
                         unnorm_key=p.unnorm_key, layout_heads=p.layout_heads,
                         stage_confirm_steps=p.stage_confirm_steps,
+                        layout_memory_frames=p.layout_memory_frames,
                         cache_dir=str(Path(cfg.logger.dir) / "cache"))

@@ -32,48 +32,21 @@ Boxes and points are in the 256 x 256 label frame, as the traces' (sim_twin/anno
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from ..layouts import LABEL_PX, Layout  # noqa: F401 (Layout re-exported)
 from .parts import load_part, save_part
 
 HEADS_FILE = "heads.safetensors"
-LABEL_PX = 256       # the traces' pixel frame
 MERGE_PX = 10.0      # a class's centre votes closer than this are one object
 NEAR_P = 0.5         # a patch votes for a class when the near head gives it this or more
 NEAR_WEIGHT = 2.0    # a group of the near head's patches alone: its least summed probability
 SUPPRESS_PX = 36.0   # ... and no kept object of its name this close (about a cell)
 GRIPPER_CLASS = "the gripper"  # the box head's class for the TCP's pixel (last of `classes`)
-
-
-@dataclass(frozen=True)
-class Layout:
-    objects: tuple[tuple[str, tuple[int, int, int, int]], ...]  # (name, (x1, y1, x2, y2)) px
-    gripper_px: tuple[int, int] | None                          # the TCP's pixel (x, y)
-
-    def visible_text(self) -> str:
-        """VISIBLE OBJECTS' content, as the traces write it: `a bowl [x1, y1, x2, y2], ...`."""
-        return ", ".join(f"{name} [{', '.join(str(v) for v in box)}]" for name, box in self.objects)
-
-    def gripper_prefix(self) -> str:
-        """GRIPPER POSITION's first point, the opening of its list: `[x, y,` (the decoder
-        writes the path's next points after it: ` x2, y2, ...]`; the byte-level BPE has the
-        space on the next number, so this is a token prefix of the whole list); empty when
-        the gripper was not seen."""
-        if self.gripper_px is None:
-            return ""
-        return f"[{self.gripper_px[0]}, {self.gripper_px[1]},"
-
-    def gripper_text(self) -> str:
-        """GRIPPER POSITION's whole content for a checkpoint trained on the gripper's place
-        alone (`"gripper_points": 1`): `[x, y]`; empty when the gripper was not seen."""
-        if self.gripper_px is None:
-            return ""
-        return f"[{self.gripper_px[0]}, {self.gripper_px[1]}]"
 
 
 class LayoutHeads(nn.Module):

@@ -19,6 +19,7 @@ from ..actions import ACTION_DIM
 from ..budget import NATURAL_CAP_TOKENS, Budget
 from ..ecot import StepStats
 from ..engines.base import GenRequest, GenResult
+from ..layoutmemory import LayoutMemory
 from ..stagehold import StageHold
 
 Steps = list[tuple[str, list[int]]]  # [(tag, content ids)], reasoning tags only
@@ -59,6 +60,9 @@ class Scheduler(ABC):
         # The stage head's step across frames (stagehold.py); no hold unless the run config
         # asks for one (`policy.stage_confirm_steps`, set by build_reasoner).
         self.stage_hold = StageHold()
+        # The layout heads' objects across frames (layoutmemory.py); off unless the run config
+        # asks for it (`policy.layout_memory_frames`, set by build_reasoner).
+        self.layout_memory = LayoutMemory()
 
     @abstractmethod
     def _step(self, ctx: "Ctx") -> tuple[list[int], Steps, list[StepStats], dict]:
@@ -73,8 +77,10 @@ class Scheduler(ABC):
                         self.engine.tokens_processed() - n0, extra)
 
     def reset(self) -> None:
-        """A new episode or instruction: forget cached reasoning and the held stage."""
+        """A new episode or instruction: forget cached reasoning, the held stage and the
+        remembered objects."""
         self.stage_hold.reset()
+        self.layout_memory.reset()
         self._forget()
 
     def _forget(self) -> None:
@@ -94,10 +100,14 @@ class Ctx:
         # The layout heads' steps for this frame (a checkpoint with heads, models/heads.py):
         # `written` steps take no request and replace any cached content in every prompt;
         # an `opening` starts its step's request, the decoder going on from it.
+        # With the layout memory on, an object hidden this frame is listed where it was seen.
         read = self.policy.read_layout
-        self.layout = read(obs.rgb224) if read is not None else None
+        memory = sched.layout_memory
+        self.layout = memory.update(read(obs.rgb224)) if read is not None else None
         self.written, self.opening = self.policy.written_steps(obs.rgb224, self.layout)
         self.written_by = {tag: "heads" for tag in self.written}
+        if read is not None and memory.last_kept and ecot.VISIBLE in self.written_by:
+            self.written_by[ecot.VISIBLE] = "heads, memory"
         self._openings: dict[str, list[int]] = {}  # each tag's opening as last asked for
         self._staged = False
         # ecot-async's background refresh runs its steps on the same frame's Ctx: the stage
