@@ -43,6 +43,17 @@ SYNC_RETREAT_LEFT_M = 0.05
 PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "done")
 
 
+MAX_GRASP_XY_M = 0.03  # ExpertParams.grasp_xy_m's most: 5 of 16 grasps held 3 cm off
+
+
+def check_grasp_xy(grasp_xy_m: float) -> None:
+    """ValueError naming the recorder's option unless `grasp_xy_m` is 0..MAX_GRASP_XY_M."""
+    if not 0.0 <= grasp_xy_m <= MAX_GRASP_XY_M:
+        raise ValueError(f"--grasp-xy-m {grasp_xy_m}: within 0..{MAX_GRASP_XY_M} m (the "
+                         "fingers hold an object 2 cm off its centre on most grasps, 3 cm off "
+                         "on a third; 0: the 8 mm waypoint check alone)")
+
+
 @dataclass(frozen=True)
 class ExpertParams:
     max_step_m: float = 0.03  # per action (the executor caps at 0.05 m)
@@ -54,6 +65,13 @@ class ExpertParams:
     plate_above_m: float = 0.012  # ... above the plate's top
     stack_above_m: float = 0.008  # ... above the lower object's top
     at_m: float = 0.008  # a waypoint counts as reached within this
+    # The descent's end: the hand is at the object also within this horizontally (and at_m
+    # vertically), and closes. The fingers hold every object 1.5 cm off its centre (and 15 of
+    # 16 at 2 cm, 11 of 16 at 2.5 cm), but at_m asks for 8 mm, less than the 2 px (~1.2 cm)
+    # that the policy's layout heads place an object to: a policy low down 1-2 cm off is
+    # labelled "move left", sees "at the gripper", stops and never closes (docs/training.md,
+    # session 44). 0: at_m alone.
+    grasp_xy_m: float = 0.0
     at_rad: float = 0.06
     grasp_steps: int = 4  # policy steps to close the hand
     release_steps: int = 3
@@ -176,9 +194,18 @@ class Expert:
         return np.r_[step_toward(ee[:3], ee[3:], goal, down_with_yaw(self._yaw), p), gripper]
 
     def _reached(self, ee, goal) -> bool:
-        near = np.linalg.norm(ee[:3] - goal) < self.params.at_m
-        turned = np.linalg.norm(rotvec_between(ee[3:], down_with_yaw(self._yaw))) < self.params.at_rad
-        return bool(near and turned)
+        return bool(np.linalg.norm(ee[:3] - goal) < self.params.at_m and self._turned(ee))
+
+    def _turned(self, ee) -> bool:
+        return bool(np.linalg.norm(rotvec_between(ee[3:], down_with_yaw(self._yaw)))
+                    < self.params.at_rad)
+
+    def _at_grasp(self, ee, at_obj) -> bool:
+        """Whether the hand is within `grasp_xy_m` of the object horizontally and at_m
+        vertically, turned: close enough to close on it."""
+        p = self.params
+        return bool(p.grasp_xy_m > 0 and np.linalg.norm(ee[:2] - at_obj[:2]) < p.grasp_xy_m
+                    and abs(ee[2] - at_obj[2]) < p.at_m and self._turned(ee))
 
     def _left_retreat(self, ee, state: TwinState, place_body: str) -> bool:
         """Whether the arm is SYNC_RETREAT_LEFT_M or more from the retreat point (over where
@@ -220,7 +247,7 @@ class Expert:
         # at the object labelled "still open" would be a state a policy without memory never
         # leaves (`agent.training.data.gripper_by_phase` mends the recordings made before).
         if phase == "descend":
-            if not self._reached(ee, at_obj):
+            if not (self._reached(ee, at_obj) or self._at_grasp(ee, at_obj)):
                 return at_obj, 1.0
             self._advance("grasp")
             phase = "grasp"

@@ -53,12 +53,14 @@ class RecordJob:
     down_first: bool = False  # the expert's ExpertParams.down_first
     hover_labels: bool = False  # annotate.Labeler's hover_m: the expert's hover height
     step_hand_labels: bool = False  # annotate.Labeler's step_hand: MOVE's hand from this step
+    grasp_xy_m: float = 0.0  # the expert's ExpertParams.grasp_xy_m (0: its at_m alone)
 
 
 def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
               noise_fraction: float = 0.3, turn: bool = True,
               noise_kind: str = "bursts", down_first: bool = False,
-              hover_labels: bool = False, step_hand_labels: bool = False) -> list[RecordJob]:
+              hover_labels: bool = False, step_hand_labels: bool = False,
+              grasp_xy_m: float = 0.0) -> list[RecordJob]:
     """`episodes` per suite, interleaved across suites (so a partial run covers all of them)."""
     suites = resolve_suites(suite_name)
     jobs = []
@@ -67,7 +69,7 @@ def plan_jobs(suite_name: str, episodes: int, seed0: int = RECORD_SEED0,
             noise = bool(np.random.default_rng(seed0 + i).random() < noise_fraction)
             jobs.append(RecordJob(len(jobs), s.name, s.tasks[i % len(s.tasks)].name, seed0 + i,
                                   noise, turn, noise_kind, down_first, hover_labels,
-                                  step_hand_labels))
+                                  step_hand_labels, grasp_xy_m))
     return jobs
 
 
@@ -139,7 +141,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     w = _W
     task = get_task(job.task)
     sim = TwinSim(w.model, task, seed)
-    expert = Expert(ExpertParams(turn=job.turn, down_first=job.down_first))
+    expert = Expert(ExpertParams(turn=job.turn, down_first=job.down_first,
+                                 grasp_xy_m=job.grasp_xy_m))
     jpegs, jpegs224, frames224, states, labels, executed, records, phases = ([] for _ in range(8))
 
     last = [None, b"", None]  # the step rendered last: its camera JPEG and its 224 px image
@@ -203,6 +206,7 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                **({"down_first": True} if job.down_first else {}),
                **({"hover_labels": True} if job.hover_labels else {}),
                **({"step_hand_labels": True} if job.step_hand_labels else {}),
+               **({"grasp_xy_m": job.grasp_xy_m} if job.grasp_xy_m else {}),
                **({"noise_kind": job.noise_kind} if noisy else {}),
                "attempts": result.attempts,
                "perturbed_steps": result.perturbed_steps,
@@ -231,20 +235,24 @@ def record(suite_name: str, episodes: int, out: str, workers: int = 2, width: in
            seed0: int = RECORD_SEED0, name: str = "twin_demos", progress: bool = True,
            physics_hz: int = PHYSICS_HZ, policy=None, turn: bool = True,
            noise_kind: str = "bursts", down_first: bool = False,
-           hover_labels: bool = False, step_hand_labels: bool = False) -> dict:
+           hover_labels: bool = False, step_hand_labels: bool = False,
+           grasp_xy_m: float = 0.0) -> dict:
     """Records (or resumes recording) the dataset at `out`; returns the throughput report.
     `policy` (a `relabel.PolicySpec`): the episodes are that policy's rollouts, relabelled by the
     expert (DAgger), instead of the expert's demonstrations. `turn`, `down_first`: those of
     ExpertParams. `hover_labels`: MOVE REASONING's vertical side while approaching is the hover
     point's (`annotate.Labeler`'s `hover_m`). `step_hand_labels`: MOVE names the hand that each
-    step's own action sets (`annotate.Labeler`'s `step_hand`).
+    step's own action sets (`annotate.Labeler`'s `step_hand`). `grasp_xy_m`: the expert's
+    (ExpertParams.grasp_xy_m).
     `noise_kind`: the noise of the `noise_fraction` episodes (`rollout.NOISE_KINDS`)."""
     from .rollout import NOISE_KINDS
     from .tasks import get_task
     if noise_kind not in NOISE_KINDS:
         raise ValueError(f"noise kind {noise_kind!r}: choose one of {sorted(NOISE_KINDS)}")
+    from .expert import check_grasp_xy
+    check_grasp_xy(grasp_xy_m)
     jobs = plan_jobs(suite_name, episodes, seed0, noise_fraction, turn, noise_kind, down_first,
-                     hover_labels, step_hand_labels)
+                     hover_labels, step_hand_labels, grasp_xy_m)
     instructions = list(dict.fromkeys(get_task(j.task).instruction for j in jobs))
     writer = DatasetWriter(out, name, POLICY_HZ, width, height, instructions,
                            policy_reasoning=policy is not None)
@@ -347,12 +355,13 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=480)
     from agent.commands.twin_cmd import add_policy_arguments
     add_policy_arguments(parser)
-    from agent.commands.twin_cmd import (DOWN_FIRST_HELP, HOVER_LABELS_HELP, NO_TURN_HELP,
-                                         STEP_HAND_LABELS_HELP)
+    from agent.commands.twin_cmd import (DOWN_FIRST_HELP, GRASP_XY_HELP, HOVER_LABELS_HELP,
+                                         NO_TURN_HELP, STEP_HAND_LABELS_HELP)
     parser.add_argument("--no-turn", action="store_true", help=NO_TURN_HELP)
     parser.add_argument("--down-first", action="store_true", help=DOWN_FIRST_HELP)
     parser.add_argument("--hover-labels", action="store_true", help=HOVER_LABELS_HELP)
     parser.add_argument("--step-hand-labels", action="store_true", help=STEP_HAND_LABELS_HELP)
+    parser.add_argument("--grasp-xy-m", type=float, default=0.0, metavar="M", help=GRASP_XY_HELP)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -361,11 +370,15 @@ def main(argv=None) -> int:
         parser.error(str(e))
     from .serve import choose_gl
     choose_gl()
-    report = record(args.suite, args.episodes, args.out, args.workers, args.width, args.height,
-                    noise_fraction=args.noise, seed0=args.seed, progress=not args.no_progress,
-                    physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
-                    noise_kind=args.noise_kind, down_first=args.down_first,
-                    hover_labels=args.hover_labels, step_hand_labels=args.step_hand_labels)
+    try:
+        report = record(args.suite, args.episodes, args.out, args.workers, args.width,
+                        args.height, noise_fraction=args.noise, seed0=args.seed,
+                        progress=not args.no_progress, physics_hz=args.physics_hz,
+                        policy=policy, turn=not args.no_turn, noise_kind=args.noise_kind,
+                        down_first=args.down_first, hover_labels=args.hover_labels,
+                        step_hand_labels=args.step_hand_labels, grasp_xy_m=args.grasp_xy_m)
+    except ValueError as e:
+        parser.error(str(e))
     print(json.dumps(report))
     return 0
 

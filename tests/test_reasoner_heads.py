@@ -280,3 +280,31 @@ def test_a_stage_head_writes_the_subtask_steps_in_every_mode(mode, policy, monke
     finally:
         sched.close()
         eng.close()
+
+
+@pytest.mark.parametrize("mode", ["ecot", "fast", "fast-async"])
+def test_the_layout_memory_lists_a_hidden_cube_of_two_in_every_mode(mode, policy):
+    """With `policy.layout_memory_frames` (build_reasoner sets the scheduler's LayoutMemory):
+    frames 0-2 show two red cubes, frame 3 one; its trace lists both, the hidden one at its
+    last box, and `reset` (a new episode) forgets them."""
+    from dataclasses import replace
+    from agent.reasoner.layoutmemory import LayoutMemory
+    left, right = ("a red cube", (40, 120, 50, 130)), ("a red cube", (70, 120, 80, 130))
+    reads = iter([(left, right)] * 3 + [(left,), (left,)])
+    two = replace(policy, read_layout=lambda rgb: Layout(next(reads), (75, 40)))
+    eng = make_engine("transformers", two)
+    sched = make_scheduler(mode, eng, SHORT)
+    sched.layout_memory = LayoutMemory(3)
+    try:
+        ds = [sched.step(Observation(f, INSTRUCTION, t)) for t, f in enumerate(frames(4))]
+        if hasattr(sched, "drain"):
+            sched.drain()
+        listed = [ecot.parse_boxes(two.decode(dict(d.steps)[ecot.VISIBLE])) for d in ds]
+        assert listed == [[left, right]] * 4
+        assert sched.layout_memory.kept_objects == 1
+        sched.reset()
+        d = sched.step(Observation(frames(1)[0], INSTRUCTION, 0))
+        assert ecot.parse_boxes(two.decode(dict(d.steps)[ecot.VISIBLE])) == [left]
+    finally:
+        sched.close()
+        eng.close()

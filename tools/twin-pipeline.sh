@@ -38,11 +38,11 @@ shift
 STAGES=${*:-record tower decoder relation stage check loop}
 for stage in $STAGES; do
   case $stage in
-    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand|record-dagger|finetune-dagger|record-dagger2|finetune-dagger2)
+    record|tower|decoder|relation|stage|check|loop|record-hover|finetune|record-hand|finetune-hand|record-dagger|finetune-dagger|record-dagger2|finetune-dagger2|record-grasp|finetune-grasp)
       ;;
     *) echo "unknown stage '$stage' (record tower decoder relation stage check loop" \
             "record-hover finetune record-hand finetune-hand record-dagger finetune-dagger record-dagger2" \
-            "finetune-dagger2)" >&2
+            "finetune-dagger2 record-grasp finetune-grasp)" >&2
        exit 2 ;;
   esac
 done
@@ -109,19 +109,19 @@ TWIN_V3=agent/reasoner/checkpoints/twin-v3  # the shipped checkpoint
 CKPT="$D/dec/export"
 LOOP_CKPT=${LOOP_CKPT:-$CKPT}
 
-# finetune_hand RUN INIT DATA: INIT's decoder trained on DATA (its tower frozen; twin-v3's
-# flags), then the relation and stage heads refitted on record-hand's sets, into
-# DATA_DIR/RUN/export.
+# finetune_hand RUN INIT DATA [HEADS_DATA]: INIT's decoder trained on DATA (its tower frozen;
+# twin-v3's flags), then the relation and stage heads refitted on HEADS_DATA (record-hand's
+# sets), into DATA_DIR/RUN/export.
 finetune_hand() {
-  local run=$1 init=$2 data=$3
+  local run=$1 init=$2 data=$3 heads_data=${4:-$TRAINH}
   train "$run" --data "$data" --steps "${FINETUNE_STEPS:-500}" --init-from "$init" \
     --vision-stem conv --freeze-vision --image-pos --order gripper-first --gripper-points 1 \
     --shift-px 5 --shift-labels --proprio --lr 3e-4 --warmup 30 --side-weight 5 \
     --relation-weight 5 --side-flip 0.5 --side-flip-full
   say "relation and stage heads into $D/$run/export"
-  python -m agent.training.relation --data "$TRAINH" --checkpoint "$D/$run/export" \
+  python -m agent.training.relation --data "$heads_data" --checkpoint "$D/$run/export" \
     --test "$TESTSH" --no-progress >>"$LOG" 2>&1
-  python -m agent.training.stage --data "$TRAINH" --checkpoint "$D/$run/export" \
+  python -m agent.training.stage --data "$heads_data" --checkpoint "$D/$run/export" \
     --test "$TESTSH" --no-progress >"$D/stage-fit-$run.json" 2>>"$LOG"
 }
 
@@ -129,9 +129,13 @@ finetune_hand() {
 # of the steps, 20 s a stage), every state relabelled by the expert with --step-hand-labels.
 record_dagger() {
   record "$1" --episodes "$3" --seed "$4" --policy "$2" --policy-mode ecot --expert-prob 0.3 \
-    --stage-s 20 --step-hand-labels
+    --stage-s 20 --step-hand-labels "${@:5}"
 }
 MIXH="$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2"  # the finetune-* stages' base
+# record-grasp's: record-hand's training sets with the expert closing 1.5 cm off (its tests kept)
+GRASP_XY_M=${GRASP_XY_M:-0.015}
+TRAING="$D/descent-b25g,$D/downfirst-a15g,$D/downfirst-a35g"
+MIXG="$D/descent-b25g*2,$D/downfirst-a15g*2,$D/downfirst-a35g*2"
 
 for stage in $STAGES; do
   case $stage in
@@ -209,6 +213,18 @@ for stage in $STAGES; do
     finetune-dagger2)  # decd's decoder on both rounds' rollouts, then the heads
       finetune_hand decd2 "$D/decd/export" \
         "$MIXH,$D/dagger-v3*3,$D/dagger-decd*3"
+      ;;
+    record-grasp)  # record-hand's training sets and twin-v3's rollouts, the hand closing 1.5 cm off
+      record descent-b25g --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
+        --step-hand-labels --grasp-xy-m "$GRASP_XY_M"
+      record downfirst-a15g --episodes 15 --seed 80000 --down-first --step-hand-labels \
+        --grasp-xy-m "$GRASP_XY_M"
+      record downfirst-a35g --episodes 35 --seed 80015 --down-first --step-hand-labels \
+        --grasp-xy-m "$GRASP_XY_M"
+      record_dagger dagger-g "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000 --grasp-xy-m "$GRASP_XY_M"
+      ;;
+    finetune-grasp)  # twin-v3's decoder on them, then the heads
+      finetune_hand decg "$TWIN_V3" "$MIXG,$D/dagger-g*4" "$TRAING"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"

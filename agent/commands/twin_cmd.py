@@ -49,6 +49,7 @@ def add_commands(sub) -> None:
     rec.add_argument("--down-first", action="store_true", help=DOWN_FIRST_HELP)
     rec.add_argument("--hover-labels", action="store_true", help=HOVER_LABELS_HELP)
     rec.add_argument("--step-hand-labels", action="store_true", help=STEP_HAND_LABELS_HELP)
+    rec.add_argument("--grasp-xy-m", type=float, default=0.0, metavar="M", help=GRASP_XY_HELP)
     rec.add_argument("--no-progress", action="store_true")
     add_policy_arguments(rec)
     rec.set_defaults(func=_record)
@@ -75,6 +76,9 @@ DOWN_FIRST_HELP = ("the expert approaches down first: straight down to the hover
 HOVER_LABELS_HELP = ("while approaching, MOVE REASONING names \"below\" only while the TCP is "
                      "above the expert's hover height over the object, not the object's own side "
                      "(sim_twin.annotate.Labeler's hover_m; twin-v2's data is without it)")
+GRASP_XY_HELP = ("the expert closes the hand once it is this close to the object's centre "
+                 "horizontally, low enough (sim_twin.expert.ExpertParams.grasp_xy_m; 0: its "
+                 "8 mm waypoint check alone, as every recording before session 44)")
 STEP_HAND_LABELS_HELP = ("MOVE names \"close gripper\" / \"open gripper\" only on the step "
                          "whose own action changes the hand, not on the two before it as ECoT's "
                          "window does (sim_twin.annotate.move_vector's step_hand; twin-v3's data "
@@ -173,6 +177,7 @@ def _record(args) -> int:
     _known_suite(args.suite)
     try:
         policy = _twin_module("record").policy_spec(args)
+        _twin_module("expert").check_grasp_xy(args.grasp_xy_m)
     except ValueError as e:
         raise CommandError(str(e)) from None
     _twin_module("serve").choose_gl()
@@ -181,7 +186,7 @@ def _record(args) -> int:
         noise_fraction=args.noise, seed0=args.seed, name=args.name, progress=not args.no_progress,
         physics_hz=args.physics_hz, policy=policy, turn=not args.no_turn,
         noise_kind=args.noise_kind, down_first=args.down_first, hover_labels=args.hover_labels,
-        step_hand_labels=args.step_hand_labels)
+        step_hand_labels=args.step_hand_labels, grasp_xy_m=args.grasp_xy_m)
     print(f"recorded {report['episodes_written']} demonstrations ({report['frames_written']} "
           f"steps) in {report['wall_s']} s: {report['episodes_per_min']} demos/min, "
           f"{report['frames_per_s']} steps/s; 500 demos would take "
