@@ -427,7 +427,10 @@ def test_bad_policy_options_name_the_option(tmp_path):
     for extra, words in ((["--policy", str(tmp_path)], "not a checkpoint directory"),
                          (["--policy", str(SHIPPED_TWIN), "--policy-mode", "slow"], "--policy-mode"),
                          (["--policy", str(SHIPPED_TWIN), "--expert-prob", "1.5"], "--expert-prob"),
-                         (["--policy", str(SHIPPED_TWIN), "--force-upto", "ACTION:"], "--force-upto")):
+                         (["--policy", str(SHIPPED_TWIN), "--force-upto", "ACTION:"], "--force-upto"),
+                         (["--policy", str(SHIPPED_TWIN), "--layout-memory", "30"],
+                          "--layout-memory 30"),
+                         (["--grasp-xy-m", "0.05"], "--grasp-xy-m 0.05")):
         done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and words in done.stderr, done.stderr[-500:]
     assert not (tmp_path / "x").exists()

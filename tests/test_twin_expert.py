@@ -227,3 +227,31 @@ def test_sync_lifts_rather_than_carries_in_a_lift_stage(model):
     expert.sync(replace(state, info={**state.info, "held": {**state.info["held"], body: True}}))
     assert expert.phase == "lift"
     assert np.isfinite(expert.act(state)).all()
+
+
+@pytest.mark.parametrize("grasp_xy_m,side_m,closes", [
+    (0.0, 0.004, True),     # within the 8 mm waypoint check: closes, as always
+    (0.0, 0.012, False),    # 1.2 cm off: goes on to the centre
+    (0.015, 0.012, True),   # ... unless grasp_xy_m allows it: the fingers hold it from there
+    (0.015, 0.02, False)])  # 2 cm off is outside 1.5 cm
+def test_grasp_xy_m_closes_the_hand_beside_the_centre_at_its_height(
+        model, grasp_xy_m, side_m, closes):
+    sim = TwinSim(model, TASKS["pick_place_cube"], 3)
+    state = twin_state(sim)
+    expert = Expert(ExpertParams(turn=False, grasp_xy_m=grasp_xy_m))
+    expert.phase = "descend"
+    obj = np.asarray(state.objects[state.info["object"]][:3], float)
+    at = replace(state, ee_pose=tuple(np.r_[obj + [side_m, 0.0, 0.002], state.ee_pose[3:]]))
+    action = expert.act(at)
+    assert bool(action[6] == 0.0) is closes
+    assert expert.phase == ("grasp" if closes else "descend")
+    high = replace(state, ee_pose=tuple(np.r_[obj + [0.004, 0.0, 0.02], state.ee_pose[3:]]))
+    expert.phase = "descend"
+    assert expert.act(high)[6] == 1.0  # over it but 2 cm up: still descending, open
+
+
+def test_grasp_xy_m_beyond_what_the_fingers_hold_is_refused():
+    from sim_twin.expert import check_grasp_xy
+    check_grasp_xy(0.015)
+    with pytest.raises(ValueError, match="--grasp-xy-m 0.05"):
+        check_grasp_xy(0.05)
