@@ -13,11 +13,16 @@
 # steps), relabelled by the expert with --step-hand-labels, and `finetune-dagger` fits twin-v3's
 # decoder and heads to record-hand's sets with the rollouts added, into DATA_DIR/decd/export;
 # `record-dagger2` and `finetune-dagger2` are the second round, decd's rollouts (16 a suite)
-# added, into DATA_DIR/decd2/export. `loop` scores LOOP_CKPT (default DATA_DIR/dec/export).
+# added, into DATA_DIR/decd2/export. Session 44's: `record-grasp` records record-hand's
+# training sets and twin-v3's rollouts (as record-dagger's) with the expert closing the hand
+# within GRASP_XY_M (1.5 cm) of the object's centre (`--grasp-xy-m`), and `finetune-grasp`
+# fits twin-v3's decoder and heads to them, into DATA_DIR/decg/export. `loop` scores LOOP_CKPT
+# (default DATA_DIR/dec/export).
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
 #   tools/twin-pipeline.sh DATA_DIR record-hand record-dagger finetune-dagger record-dagger2 finetune-dagger2
+#   tools/twin-pipeline.sh DATA_DIR record-hand record-grasp finetune-grasp
 #   LOOP_EPISODES=10 LOOP_CKPT=DATA_DIR/decd2/export LOOP_OUT=loop-decd2 tools/twin-pipeline.sh DATA_DIR loop
 #
 # The recordings and training runs skip what is already done (a recording moves into place only
@@ -29,7 +34,8 @@
 # in DATA_DIR/*.json, *.txt and DATA_DIR/pipeline.log.
 # Knobs (environment): TOWER_STEPS (2400), DECODER_STEPS (1200), WORKERS (2), LOOP_EPISODES (2),
 # LOOP_OUT (dec-cl), LOOP_CKPT (DATA_DIR/dec/export), FINETUNE_STEPS (the finetune-* stages',
-# 500), DAGGER_EPISODES (record-dagger's, a suite: 8), DAGGER2_EPISODES (record-dagger2's: 16).
+# 500), DAGGER_EPISODES (record-dagger's and record-grasp's, a suite: 8), DAGGER2_EPISODES
+# (record-dagger2's: 16), GRASP_XY_M (record-grasp's, 0.015).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -223,8 +229,8 @@ for stage in $STAGES; do
         --grasp-xy-m "$GRASP_XY_M"
       record_dagger dagger-g "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000 --grasp-xy-m "$GRASP_XY_M"
       ;;
-    finetune-grasp)  # twin-v3's decoder on them, then the heads
-      finetune_hand decg "$TWIN_V3" "$MIXG,$D/dagger-g*4" "$TRAING"
+    finetune-grasp)  # twin-v3's decoder on them, then the heads (on the rollouts too)
+      finetune_hand decg "$TWIN_V3" "$MIXG,$D/dagger-g*4" "$TRAING,$D/dagger-g"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"
