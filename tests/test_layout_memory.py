@@ -83,3 +83,25 @@ def test_no_layout_passes_through():
 def test_bad_settings_are_refused(frames, keep):
     with pytest.raises(ValueError, match="layout memory"):
         LayoutMemory(frames, keep)
+
+
+def test_the_run_config_checks_its_range_and_build_reasoner_sets_it():
+    from agent.config import PolicyConfig
+    from agent.configload import ConfigError
+    assert PolicyConfig().layout_memory_frames == 0   # off unless asked for
+    with pytest.raises(ConfigError, match="policy.layout_memory_frames"):
+        PolicyConfig(layout_memory_frames=21)
+    from agent.reasoner.runtime import ReasonerSpec
+    assert ReasonerSpec(model="twin").layout_memory_frames == 0
+
+
+def test_build_reasoner_gives_the_scheduler_the_specs_memory(tmp_path):
+    pytest.importorskip("torch")
+    from agent.reasoner.checkpoints import tiny_checkpoint
+    from agent.reasoner.runtime import ReasonerSpec, build_reasoner
+    ckpt = tiny_checkpoint("twin", tmp_path / "ckpt")
+    r = build_reasoner(ReasonerSpec(model=str(ckpt), mode="ecot", layout_memory_frames=4))
+    try:
+        assert r.scheduler.layout_memory.frames == 4
+    finally:
+        r.close()
