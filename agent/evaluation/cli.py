@@ -41,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy.stage_confirm_steps for every mode: frames in a row the stage "
                         "head must pick a new plan step on before SUBTASK moves to it "
                         "(default: the base config's)")
+    p.add_argument("--layout-memory-frames", type=int, default=EvalSettings.layout_memory_frames,
+                   metavar="N",
+                   help="policy.layout_memory_frames for every mode: an object the layout heads "
+                        "lose while another of its name is seen stays listed (0: off; default: "
+                        "the base config's)")
     p.add_argument("--hand", choices=("policy", "move"), default=EvalSettings.hand,
                    help="policy.hand for every mode: `move` sets the action's hand as the "
                         "trace's MOVE names it (default: the base config's)")
@@ -79,7 +84,7 @@ def run(args) -> int:
                      max_duration_s=args.max_duration_s, seed=args.seed,
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
                      settle_s=args.settle_s, stage_confirm_steps=args.stage_confirm_steps,
-                     hand=args.hand,
+                     hand=args.hand, layout_memory_frames=args.layout_memory_frames,
                      logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]

@@ -54,6 +54,7 @@ class EvalSettings:
     settle_s: float | None = None   # policy.settle_s for every mode (None: the base config's)
     stage_confirm_steps: int | None = None  # policy.stage_confirm_steps (None: the base config's)
     hand: str | None = None         # policy.hand for every mode (None: the base config's)
+    layout_memory_frames: int | None = None  # policy.layout_memory_frames (None: the base's)
     logger: bool = True             # record MCAP like a real run
     # The twin's depth stream (camera.depth). The twin policy reads color only; depth at 15 fps
     # costs the twin's renderer, the bus and the logger's compression CPU the policy would use.
@@ -166,6 +167,8 @@ def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
         cfg["policy"]["stage_confirm_steps"] = s.stage_confirm_steps
     if s.hand is not None:
         cfg["policy"]["hand"] = s.hand
+    if s.layout_memory_frames is not None:
+        cfg["policy"]["layout_memory_frames"] = s.layout_memory_frames
     cfg.setdefault("safety", {}).update(max_action_ttl_s=s.action_ttl_s,
                                         stop_after_s=s.stop_after_s)
     cfg.setdefault("executor", {})["arm_on_start"] = True
