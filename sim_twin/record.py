@@ -214,6 +214,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                    "policy_rotation": "held" if actor.hold else "policy",
                    **({"layout_memory_frames": w.policy.layout_memory_frames}
                       if w.policy.layout_memory_frames else {}),
+                   **({"stage_confirm_steps": w.policy.stage_confirm_steps}
+                      if w.policy.stage_confirm_steps > 1 else {}),
                    "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
                    "success": result.success}
                   if actor is not None else {})})
@@ -337,7 +339,8 @@ def policy_spec(args):
     if args.policy_mode not in SCHEDULERS:
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
-                      args.force_upto, args.policy_rotation, args.layout_memory)
+                      args.force_upto, args.policy_rotation, args.layout_memory,
+                      args.stage_confirm_steps)
 
 
 def main(argv=None) -> int:

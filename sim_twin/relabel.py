@@ -33,6 +33,8 @@ class PolicySpec:
     rotation: str = "auto"
     # The agent's `policy.layout_memory_frames` (agent/reasoner/layoutmemory.py; 0: off).
     layout_memory_frames: int = 0
+    # The agent's `policy.stage_confirm_steps` (agent/reasoner/stagehold.py; 1: no hold).
+    stage_confirm_steps: int = 1
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
@@ -47,6 +49,10 @@ class PolicySpec:
         if not 0 <= self.layout_memory_frames <= MAX_MEMORY_FRAMES:
             raise ValueError(f"--layout-memory {self.layout_memory_frames}: must be within "
                              f"0..{MAX_MEMORY_FRAMES} frames (0: off)")
+        from agent.reasoner.stagehold import MAX_CONFIRM_STEPS
+        if not 1 <= self.stage_confirm_steps <= MAX_CONFIRM_STEPS:
+            raise ValueError(f"--stage-confirm-steps {self.stage_confirm_steps}: must be "
+                             f"within 1..{MAX_CONFIRM_STEPS} frames (1: no hold)")
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
@@ -59,7 +65,8 @@ def load_reasoner(spec: PolicySpec):
     from agent.reasoner.runtime import ReasonerSpec, build_reasoner
     return build_reasoner(ReasonerSpec(model=spec.checkpoint, engine="transformers",
                                        mode=spec.mode,
-                                       layout_memory_frames=spec.layout_memory_frames))
+                                       layout_memory_frames=spec.layout_memory_frames,
+                                       stage_confirm_steps=spec.stage_confirm_steps))
 
 
 class PolicyActor:

@@ -430,6 +430,8 @@ def test_bad_policy_options_name_the_option(tmp_path):
                          (["--policy", str(SHIPPED_TWIN), "--force-upto", "ACTION:"], "--force-upto"),
                          (["--policy", str(SHIPPED_TWIN), "--layout-memory", "30"],
                           "--layout-memory 30"),
+                         (["--policy", str(SHIPPED_TWIN), "--stage-confirm-steps", "0"],
+                          "--stage-confirm-steps 0"),
                          (["--grasp-xy-m", "0.05"], "--grasp-xy-m 0.05")):
         done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and words in done.stderr, done.stderr[-500:]

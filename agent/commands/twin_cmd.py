@@ -121,6 +121,9 @@ def add_policy_arguments(parser) -> None:
     parser.add_argument("--layout-memory", type=int, default=PolicySpec.layout_memory_frames,
                         metavar="FRAMES",
                         help="with --policy: the agent's policy.layout_memory_frames (0: off)")
+    parser.add_argument("--stage-confirm-steps", type=int, default=PolicySpec.stage_confirm_steps,
+                        metavar="FRAMES",
+                        help="with --policy: the agent's policy.stage_confirm_steps (1: no hold)")
 
 
 def _twin_module(name: str):
