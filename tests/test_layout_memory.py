@@ -105,3 +105,12 @@ def test_build_reasoner_gives_the_scheduler_the_specs_memory(tmp_path):
         assert r.scheduler.layout_memory.frames == 4
     finally:
         r.close()
+
+
+def test_the_memory_and_the_layout_are_torch_free():
+    import subprocess
+    import sys
+    code = ("import sys, agent.reasoner.layoutmemory, agent.reasoner.layouts; "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-500:]
