@@ -56,6 +56,7 @@ class LayoutMemory:
     def update(self, layout: Layout | None) -> Layout | None:
         """This frame's layout as the trace lists it: the heads' `layout` with the objects kept."""
         if layout is None or self.frames == 0:
+            self.last_kept = ()
             return layout
         seen = list(layout.objects)
         kept: list[tuple[str, tuple, int]] = []
