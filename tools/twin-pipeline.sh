@@ -137,6 +137,15 @@ record_dagger() {
   record "$1" --episodes "$3" --seed "$4" --policy "$2" --policy-mode ecot --expert-prob 0.3 \
     --stage-s 20 --step-hand-labels "${@:5}"
 }
+# record_hand_sets SUFFIX [ARGS...]: record-hand's three training sets (descent-b25SUFFIX,
+# downfirst-a15SUFFIX, downfirst-a35SUFFIX) with --step-hand-labels and ARGS.
+record_hand_sets() {
+  local x=$1; shift
+  record "descent-b25$x" --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
+    --step-hand-labels "$@"
+  record "downfirst-a15$x" --episodes 15 --seed 80000 --down-first --step-hand-labels "$@"
+  record "downfirst-a35$x" --episodes 35 --seed 80015 --down-first --step-hand-labels "$@"
+}
 MIXH="$D/descent-b25s*2,$D/downfirst-a15s*2,$D/downfirst-a35s*2"  # the finetune-* stages' base
 # record-grasp's: record-hand's training sets with the expert closing 1.5 cm off (its tests kept)
 GRASP_XY_M=${GRASP_XY_M:-0.015}
@@ -199,10 +208,7 @@ for stage in $STAGES; do
       record descentw-tests --episodes 3 --seed 90000 --noise 1.0 --noise-kind descent-wide \
         --step-hand-labels
       record downfirst-tests --episodes 3 --seed 91000 --down-first --step-hand-labels
-      record descent-b25s --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
-        --step-hand-labels
-      record downfirst-a15s --episodes 15 --seed 80000 --down-first --step-hand-labels
-      record downfirst-a35s --episodes 35 --seed 80015 --down-first --step-hand-labels
+      record_hand_sets s
       ;;
     finetune-hand)  # twin-v2's decoder on them (its tower frozen), then the heads: twin-v3
       finetune_hand dech "$(twin_v2_last)" "$MIXH"
@@ -221,12 +227,7 @@ for stage in $STAGES; do
         "$MIXH,$D/dagger-v3*3,$D/dagger-decd*3"
       ;;
     record-grasp)  # record-hand's training sets and twin-v3's rollouts, the hand closing 1.5 cm off
-      record descent-b25g --episodes 25 --seed 70000 --noise 1.0 --noise-kind descent-wide \
-        --step-hand-labels --grasp-xy-m "$GRASP_XY_M"
-      record downfirst-a15g --episodes 15 --seed 80000 --down-first --step-hand-labels \
-        --grasp-xy-m "$GRASP_XY_M"
-      record downfirst-a35g --episodes 35 --seed 80015 --down-first --step-hand-labels \
-        --grasp-xy-m "$GRASP_XY_M"
+      record_hand_sets g --grasp-xy-m "$GRASP_XY_M"
       record_dagger dagger-g "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000 --grasp-xy-m "$GRASP_XY_M"
       ;;
     finetune-grasp)  # twin-v3's decoder on them, then the heads (on the rollouts too)
