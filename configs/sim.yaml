@@ -23,7 +23,7 @@ twin:
   # own default is 0.5 m/s^2); configure the real node the same (docs/runbook.md).
   budget_accel_mps2: 1.5
 policy:
-  # The shipped twin ECoT policy (agent/reasoner/checkpoints/twin-v3, its MODEL_CARD.md) in
+  # The shipped twin ECoT policy (agent/reasoner/checkpoints/twin-v4, its MODEL_CARD.md) in
   # Fast ECoT's asynchronous mode; `--policy expert` runs the twin's scripted expert instead.
   kind: reasoner
   model: twin
@@ -35,6 +35,9 @@ policy:
   # (config.json "position_only": trained on --no-turn demonstrations), `policy` executes the
   # decoded rotation, `hold` always holds (README, "position-only").
   rotation: auto
+  # An object the layout heads listed on each of the last 5 frames stays listed (at its last
+  # box) while one of its kind is still seen: the cube a hand hides (README, "Remembering hidden objects").
+  layout_memory_frames: 5
 executor:
   rate_hz: 50.0
   arm_on_start: true   # sim only; a real arm is armed by the operator

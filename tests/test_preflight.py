@@ -140,12 +140,12 @@ def test_model_files_and_unnorm_key(tmp_path):
 
 
 def test_model_names_twin_and_tiny(tmp_path, monkeypatch):
-    """`twin` is checked where it points (the shipped twin-v3, or $ECOT_TWIN_CHECKPOINT);
+    """`twin` is checked where it points (the shipped twin-v4, or $ECOT_TWIN_CHECKPOINT);
     `tiny` is made on first use, so there is nothing to check."""
     sim = config(tmp_path)
     assert sim.policy.kind == "reasoner" and sim.policy.model == "twin"  # sim.yaml's default
     r = model_files_check(sim)
-    assert r.ok and r.detail.startswith("twin-v3 (ecot-twin"), r.detail
+    assert r.ok and r.detail.startswith("twin-v4 (ecot-twin"), r.detail
     monkeypatch.setenv("ECOT_TWIN_CHECKPOINT", str(tmp_path / "elsewhere"))
     r = model_files_check(sim)
     assert not r.ok and "no such directory" in r.detail

@@ -90,8 +90,8 @@ def test_preflight_passes_against_the_twin_then_fails_when_it_stops(twin, capsys
     by_name = {r.name: r for r in results}
     assert by_name["arm: lease free"].status == "PASS"
     assert by_name["arm: robot idle, no errors"].status == "PASS"
-    model = by_name["model: checkpoint and unnorm_key"]  # sim.yaml's policy: the shipped twin-v3
-    assert model.status == "PASS" and model.detail.startswith("twin-v3 (ecot-twin"), model.detail
+    model = by_name["model: checkpoint and unnorm_key"]  # sim.yaml's policy: the shipped twin-v4
+    assert model.status == "PASS" and model.detail.startswith("twin-v4 (ecot-twin"), model.detail
 
     # A client holding the lease fails that item, and only that one of the arm's.
     import franka_node

@@ -16,8 +16,8 @@
 # added, into DATA_DIR/decd2/export. Session 44's: `record-grasp` records record-hand's
 # training sets and twin-v3's rollouts (as record-dagger's) with the expert closing the hand
 # within GRASP_XY_M (1.5 cm) of the object's centre (`--grasp-xy-m`), and `finetune-grasp`
-# fits twin-v3's decoder and heads to them, into DATA_DIR/decg/export. `loop` scores LOOP_CKPT
-# (default DATA_DIR/dec/export).
+# fits twin-v3's decoder and heads to them, into DATA_DIR/decg/export: twin-v4. `loop` scores
+# LOOP_CKPT (default DATA_DIR/dec/export).
 #
 #   tools/twin-pipeline.sh DATA_DIR [STAGE...]   # stages: record tower decoder relation stage check loop
 #   tools/twin-pipeline.sh DATA_DIR record-hover finetune
@@ -104,6 +104,8 @@ twin_v1() { from_history twin-v1 f863741; }
 twin_v2() { from_history twin-v2 68d48d5; }
 # twin-v2 as last shipped (with "position_only"), which twin-v3 replaced in the tree.
 twin_v2_last() { from_history twin-v2 2811b090e4df92c305ca68b81fcfa66c6f5f38fb twin-v2-last; }
+# twin-v3 as last shipped, which twin-v4 (finetune-grasp's decg) replaced in the tree.
+twin_v3() { from_history twin-v3 c5320a0d98c0072a5e945d77eb2c39027b82bb47; }
 
 TRAIN="$D/descent-b25,$D/descent-b75,$D/downfirst-a15,$D/downfirst-a35"
 TRAIN3="$D/descent-b25h,$D/downfirst-a15h,$D/downfirst-a35h"  # finetune's (no descent-b75)
@@ -111,7 +113,6 @@ TESTS3="$D/descentw-testh,$D/downfirst-testh"
 TRAINH="$D/descent-b25s,$D/downfirst-a15s,$D/downfirst-a35s"  # finetune-hand's
 TESTSH="$D/descentw-tests,$D/downfirst-tests"
 TESTS="$D/descentw-test,$D/downfirst-test"
-TWIN_V3=agent/reasoner/checkpoints/twin-v3  # the shipped checkpoint
 CKPT="$D/dec/export"
 LOOP_CKPT=${LOOP_CKPT:-$CKPT}
 
@@ -214,10 +215,10 @@ for stage in $STAGES; do
       finetune_hand dech "$(twin_v2_last)" "$MIXH"
       ;;
     record-dagger)  # twin-v3's rollouts under ecot, relabelled by the expert (DAgger)
-      record_dagger dagger-v3 "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000
+      record_dagger dagger-v3 "$(twin_v3)" "${DAGGER_EPISODES:-8}" 60000
       ;;
     finetune-dagger)  # twin-v3's decoder on record-hand's sets and the rollouts, then the heads
-      finetune_hand decd "$TWIN_V3" "$MIXH,$D/dagger-v3*4"
+      finetune_hand decd "$(twin_v3)" "$MIXH,$D/dagger-v3*4"
       ;;
     record-dagger2)  # decd's rollouts, as record-dagger's
       record_dagger dagger-decd "$D/decd/export" "${DAGGER2_EPISODES:-16}" 61000
@@ -228,10 +229,10 @@ for stage in $STAGES; do
       ;;
     record-grasp)  # record-hand's training sets and twin-v3's rollouts, the hand closing 1.5 cm off
       record_hand_sets g --grasp-xy-m "$GRASP_XY_M"
-      record_dagger dagger-g "$TWIN_V3" "${DAGGER_EPISODES:-8}" 60000 --grasp-xy-m "$GRASP_XY_M"
+      record_dagger dagger-g "$(twin_v3)" "${DAGGER_EPISODES:-8}" 60000 --grasp-xy-m "$GRASP_XY_M"
       ;;
     finetune-grasp)  # twin-v3's decoder on them, then the heads (on the rollouts too)
-      finetune_hand decg "$TWIN_V3" "$MIXG,$D/dagger-g*4" "$TRAING,$D/dagger-g"
+      finetune_hand decg "$(twin_v3)" "$MIXG,$D/dagger-g*4" "$TRAING,$D/dagger-g"
       ;;
     check)  # the layout heads alone, then free-running with the relation (and stage) heads
       say "check $CKPT"

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="episodes per suite and mode (spread over the suite's tasks)")
     p.add_argument("--checkpoint", default=default_checkpoint(),
                    help="policy.model: a checkpoint directory, `twin` or `tiny` (default: the "
-                        "shipped agent/reasoner/checkpoints/twin-v3)")
+                        "shipped agent/reasoner/checkpoints/twin-v4)")
     p.add_argument("--engine", default=EvalSettings.engine, choices=("transformers", "vllm"))
     p.add_argument("--max-steps", type=int, default=EvalSettings.max_steps_per_stage,
                    help="policy steps per episode and stage (twin-long: 2 stages)")

@@ -29,7 +29,7 @@ STARTUP_S, BETWEEN_S = 25.0, 3.0
 
 
 def default_checkpoint() -> str:
-    """The shipped twin-v3 checkpoint when it is there, else `twin` (policy.model's resolution)."""
+    """The shipped twin-v4 checkpoint when it is there, else `twin` (policy.model's resolution)."""
     from agent.reasoner.checkpoints import SHIPPED_TWIN
     return str(SHIPPED_TWIN) if (SHIPPED_TWIN / "config.json").is_file() else "twin"
 

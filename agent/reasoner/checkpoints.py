@@ -1,7 +1,7 @@
 """Resolving `policy.model`: a checkpoint directory, or `twin` / `tiny`.
 
     <dir>   a local HF-layout directory (twin layout or OpenVLA/ECoT layout)
-    twin    the shipped twin policy: $ECOT_TWIN_CHECKPOINT, else agent/reasoner/checkpoints/twin-v3;
+    twin    the shipped twin policy: $ECOT_TWIN_CHECKPOINT, else agent/reasoner/checkpoints/twin-v4;
             until a trained one is shipped, falls back to `tiny` (with a warning)
     tiny    a random twin-layout checkpoint, generated once into <cache_dir>/tiny-twin
             (`tiny-openvla`: the OpenVLA layout, into <cache_dir>/tiny-openvla)
@@ -15,7 +15,7 @@ from pathlib import Path
 
 log = logging.getLogger("ecot.reasoner")
 
-SHIPPED_TWIN = Path(__file__).parent / "checkpoints" / "twin-v3"
+SHIPPED_TWIN = Path(__file__).parent / "checkpoints" / "twin-v4"
 TINY_LAYOUTS: dict[str, str] = {"tiny": "twin", "tiny-twin": "twin", "tiny-openvla": "openvla"}
 TINY_VERSION = "v2"  # bump when make_tiny changes what it writes
 
@@ -40,7 +40,7 @@ def tiny_checkpoint(layout: str = "twin", cache_dir: str | Path | None = None) -
 
 
 def shipped_twin() -> Path:
-    """Where `twin` points: $ECOT_TWIN_CHECKPOINT, else the shipped twin-v3."""
+    """Where `twin` points: $ECOT_TWIN_CHECKPOINT, else the shipped twin-v4."""
     return Path(os.environ.get("ECOT_TWIN_CHECKPOINT", SHIPPED_TWIN))
 
 
