@@ -142,6 +142,10 @@ class PolicyConfig:
     # hidden ones at their last boxes (the arm over one of two red cubes hides it; the traces
     # list it). 0: each frame's heads as read (agent/reasoner/layoutmemory.py).
     layout_memory_frames: int = 0
+    # Reasoner: once the action's hand changes (open <-> closed) it keeps the new hand for this
+    # many steps in all, whatever the policy decodes, so the gripper finishes its motion before
+    # the policy reads its opening again (agent/reasoner/handhold.py). 0 or 1: as decoded.
+    hand_hold_steps: int = 0
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"
     engine: Literal["transformers", "vllm"] = "transformers"
@@ -189,6 +193,9 @@ class PolicyConfig:
         require(0 <= self.layout_memory_frames <= MAX_MEMORY_FRAMES,
                 "policy.layout_memory_frames",
                 f"must be within 0..{MAX_MEMORY_FRAMES} frames (0: off)")
+        from .reasoner.handhold import MAX_HOLD_STEPS  # torch-free
+        require(0 <= self.hand_hold_steps <= MAX_HOLD_STEPS, "policy.hand_hold_steps",
+                f"must be within 0..{MAX_HOLD_STEPS} steps (0 or 1: off)")
 
 
 @dataclass(frozen=True)

@@ -216,6 +216,9 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                       if w.policy.layout_memory_frames else {}),
                    **({"stage_confirm_steps": w.policy.stage_confirm_steps}
                       if w.policy.stage_confirm_steps > 1 else {}),
+                   **({"hand_hold_steps": w.policy.hand_hold_steps,
+                       "hands_held": actor.reasoner.hand_hold.held_steps}
+                      if w.policy.hand_hold_steps > 1 else {}),
                    "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
                    "success": result.success}
                   if actor is not None else {})})
@@ -340,7 +343,7 @@ def policy_spec(args):
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
                       args.force_upto, args.policy_rotation, args.layout_memory,
-                      args.stage_confirm_steps)
+                      args.stage_confirm_steps, args.hand_hold_steps)
 
 
 def main(argv=None) -> int:

@@ -35,6 +35,8 @@ class PolicySpec:
     layout_memory_frames: int = 0
     # The agent's `policy.stage_confirm_steps` (agent/reasoner/stagehold.py; 1: no hold).
     stage_confirm_steps: int = 1
+    # The agent's `policy.hand_hold_steps` (agent/reasoner/handhold.py; 0 or 1: off).
+    hand_hold_steps: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
@@ -53,6 +55,10 @@ class PolicySpec:
         if not 1 <= self.stage_confirm_steps <= MAX_CONFIRM_STEPS:
             raise ValueError(f"--stage-confirm-steps {self.stage_confirm_steps}: must be "
                              f"within 1..{MAX_CONFIRM_STEPS} frames (1: no hold)")
+        from agent.reasoner.handhold import MAX_HOLD_STEPS
+        if not 0 <= self.hand_hold_steps <= MAX_HOLD_STEPS:
+            raise ValueError(f"--hand-hold-steps {self.hand_hold_steps}: must be within "
+                             f"0..{MAX_HOLD_STEPS} steps (0 or 1: off)")
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
@@ -66,7 +72,8 @@ def load_reasoner(spec: PolicySpec):
     return build_reasoner(ReasonerSpec(model=spec.checkpoint, engine="transformers",
                                        mode=spec.mode,
                                        layout_memory_frames=spec.layout_memory_frames,
-                                       stage_confirm_steps=spec.stage_confirm_steps))
+                                       stage_confirm_steps=spec.stage_confirm_steps,
+                                       hand_hold_steps=spec.hand_hold_steps))
 
 
 class PolicyActor:

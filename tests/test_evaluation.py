@@ -42,11 +42,14 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
     settled = load_config(write_job_config(Job("ecot", "twin-object", "twin-object/cube_bowl", 1, 0),
                                            EvalSettings(checkpoint="tiny", settle_s=0.2,
                                                         stage_confirm_steps=3,
-                                                        layout_memory_frames=5),
+                                                        layout_memory_frames=0,
+                                                        hand_hold_steps=4),
                                            tmp_path / "settled"))
     assert settled.policy.settle_s == 0.2 and settled.policy.stage_confirm_steps == 3
-    assert settled.policy.layout_memory_frames == 5
-    assert a.policy.stage_confirm_steps == 1 and a.policy.layout_memory_frames == 0
+    assert settled.policy.layout_memory_frames == 0 and settled.policy.hand_hold_steps == 4
+    # the base config's (configs/sim.yaml: the memory on, the hold off), unless overridden
+    assert a.policy.stage_confirm_steps == 1 and a.policy.layout_memory_frames == 5
+    assert a.policy.hand_hold_steps == 0
     assert a.bus.anchor != b.bus.anchor and a.arm.endpoint != b.arm.endpoint and a.robot != b.robot
     with pytest.raises(Exception):  # the safety layer's own checks still apply
         write_job_config(Job("ecot", "s", "twin-object/cube_bowl", 1, 0),

@@ -124,6 +124,9 @@ def add_policy_arguments(parser) -> None:
     parser.add_argument("--stage-confirm-steps", type=int, default=PolicySpec.stage_confirm_steps,
                         metavar="FRAMES",
                         help="with --policy: the agent's policy.stage_confirm_steps (1: no hold)")
+    parser.add_argument("--hand-hold-steps", type=int, default=PolicySpec.hand_hold_steps,
+                        metavar="STEPS",
+                        help="with --policy: the agent's policy.hand_hold_steps (0 or 1: off)")
 
 
 def _twin_module(name: str):

@@ -46,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy.layout_memory_frames for every mode: an object the layout heads "
                         "lose while another of its name is seen stays listed (0: off; default: "
                         "the base config's)")
+    p.add_argument("--hand-hold-steps", type=int, default=EvalSettings.hand_hold_steps,
+                   metavar="N",
+                   help="policy.hand_hold_steps for every mode: a changed hand is kept for N "
+                        "steps (0 or 1: off; default: the base config's)")
     p.add_argument("--hand", choices=("policy", "move"), default=EvalSettings.hand,
                    help="policy.hand for every mode: `move` sets the action's hand as the "
                         "trace's MOVE names it (default: the base config's)")
@@ -85,6 +89,7 @@ def run(args) -> int:
                      action_ttl_s=args.action_ttl_s, stop_after_s=args.stop_after_s,
                      settle_s=args.settle_s, stage_confirm_steps=args.stage_confirm_steps,
                      hand=args.hand, layout_memory_frames=args.layout_memory_frames,
+                     hand_hold_steps=args.hand_hold_steps,
                      logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]

@@ -14,6 +14,7 @@ import numpy as np
 
 from .actions import gripper_to_open01
 from .budget import Budget
+from .handhold import HandHold
 from .layoutmemory import LayoutMemory
 from .stagehold import StageHold
 
@@ -32,6 +33,7 @@ class ReasonerSpec:
     layout_heads: bool = True   # a checkpoint's layout heads write VISIBLE OBJECTS (models/heads.py)
     stage_confirm_steps: int = 1  # frames the stage head's new step must hold (stagehold.py)
     layout_memory_frames: int = 0  # the layout heads' objects kept across frames (layoutmemory.py)
+    hand_hold_steps: int = 0    # steps a changed hand is kept (handhold.py; 0 or 1: off)
 
     @property
     def dtype(self) -> str:
@@ -39,8 +41,9 @@ class ReasonerSpec:
 
 
 class Reasoner:
-    def __init__(self, policy, engine, scheduler):
+    def __init__(self, policy, engine, scheduler, hand_hold: HandHold | None = None):
         self.policy, self.engine, self.scheduler = policy, engine, scheduler
+        self.hand_hold = hand_hold or HandHold()  # off unless built with hand_hold_steps
 
     @property
     def proprio_dims(self) -> int:
@@ -58,7 +61,7 @@ class Reasoner:
         from .schedulers import Observation
         d = self.scheduler.step(Observation(rgb224, instruction, t,
                                             None if proprio is None else tuple(proprio)))
-        return to_delta(self.policy, d.action_ids), d
+        return self.hand_hold.apply(to_delta(self.policy, d.action_ids)), d
 
     def step_text(self, decision, tag: str) -> str | None:
         """The text of `tag`'s step in the trace the decision's action was conditioned on."""
@@ -72,6 +75,7 @@ class Reasoner:
 
     def reset(self) -> None:
         self.scheduler.reset()
+        self.hand_hold.reset()
         self.engine.reset_prefix_cache()
 
     def close(self) -> None:
@@ -109,7 +113,7 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
     scheduler = make_scheduler(spec.mode, engine, Budget() if force else None)
     scheduler.stage_hold = StageHold(spec.stage_confirm_steps)
     scheduler.layout_memory = LayoutMemory(spec.layout_memory_frames)
-    return Reasoner(policy, engine, scheduler)
+    return Reasoner(policy, engine, scheduler, HandHold(spec.hand_hold_steps))
 
 
 def spec_from_config(cfg) -> ReasonerSpec:
@@ -118,4 +122,5 @@ def spec_from_config(cfg) -> ReasonerSpec:
                         unnorm_key=p.unnorm_key, layout_heads=p.layout_heads,
                         stage_confirm_steps=p.stage_confirm_steps,
                         layout_memory_frames=p.layout_memory_frames,
+                        hand_hold_steps=p.hand_hold_steps,
                         cache_dir=str(Path(cfg.logger.dir) / "cache"))

@@ -50,6 +50,7 @@ class PolicyLoop:
         self.hold = holds(ctx.cfg.policy.rotation, reasoner.position_only)
         self.hand_from_move = ctx.cfg.policy.hand == "move"
         self.hands_set = 0  # actions whose hand MOVE changed
+        self.hands_held = 0  # actions whose hand the hand hold kept, past episodes (handhold.py)
         self.frames, self.instruction = Latest(), Latest()
         self.period_ns = int(1e9 / ctx.cfg.policy.rate_hz)
         self.frame_wait_s = 1.5 / ctx.cfg.camera.fps
@@ -146,6 +147,7 @@ class PolicyLoop:
         if got is not None:
             instr, self._instr_version = got
             if instr.reset or instr.episode_id != self._episode:
+                self.hands_held += self.reasoner.hand_hold.held_steps
                 self.reasoner.reset()
                 self._t = 0
                 log.info("policy: episode %s: %r (reasoning cache cleared)", instr.episode_id, instr.text)
@@ -218,6 +220,9 @@ def body(ctx: WorkerContext) -> None:
                      if reasoner.position_only else "")
         if loop.hand_from_move:
             log.info("policy: the hand follows the trace's MOVE where it names it (policy.hand move)")
+        if reasoner.hand_hold.hold_steps > 1:
+            log.info("policy: a changed hand is kept for %d steps (policy.hand_hold_steps)",
+                     reasoner.hand_hold.hold_steps)
         loop.start()
         ctx.ready()
         while not ctx.stopping.wait(0.2):
@@ -225,9 +230,10 @@ def body(ctx: WorkerContext) -> None:
         loop.join(timeout_s=30)
         log.info("policy: stopped (%d actions, %d stale frames skipped, %d frames dropped, "
                  "%d errors, %d frames without an arm state, %d unusable arm states, %d held "
-                 "actions without a recent orientation, %d hands set by MOVE)",
+                 "actions without a recent orientation, %d hands set by MOVE, %d hands held)",
                  loop.action_seq, loop.stale_drops, loop.frames.dropped, loop.errors,
-                 loop.no_arm_state, loop.bad_arm_state, loop.no_orientation, loop.hands_set)
+                 loop.no_arm_state, loop.bad_arm_state, loop.no_orientation, loop.hands_set,
+                 loop.hands_held + reasoner.hand_hold.held_steps)
     finally:
         reasoner.close()
 
