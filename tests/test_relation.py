@@ -181,3 +181,56 @@ def test_a_fit_on_a_recording_beats_the_commonest_side_and_loads_with_the_policy
     (ckpt / "config.json").write_text(json.dumps(meta_all))
     with pytest.raises(ValueError, match="refit it"):
         load_policy(ckpt)
+
+
+def test_boxes_heads_fits_on_the_layout_heads_reading_of_each_frame(demos, tmp_path):
+    """`--boxes heads` (agent/training/heads_read.py): the examples' boxes and point are what
+    the checkpoint's layout heads read off each recorded frame, cached per episode file; the
+    sides stay the labels'."""
+    import pyarrow.parquet as pq
+    from agent.reasoner.make_tiny import make_twin
+    from agent.reasoner.models.heads import LayoutHeads
+    from agent.training.data import episode_files
+    from agent.training.head_fit import recorded_steps
+    from agent.training.heads_read import HeadsReader, with_layout
+    from agent.training.relation import examples, run
+    files = episode_files(demos)
+    frames = len(pq.read_table(files[0], columns=["reasoning"]))
+
+    class Fixed:  # one known layout on every frame: the bowl at the same box, the gripper left
+        def of_file(self, path):
+            n = len(pq.read_table(path, columns=["reasoning"]))
+            return [Layout((("a bowl", (100, 100, 130, 130)),), (60, 115))] * n
+
+    steps = list(recorded_steps(files[:1], Fixed()))
+    assert len(steps) == frames
+    assert all(t[ecot.VISIBLE] == "a bowl [100, 100, 130, 130]" and t[ecot.GRIPPER] == "[60, 115]"
+               for t, _ in steps)
+    labels = examples(files)
+    heads = examples(files, None, Fixed())
+    if len(heads["sides"]):  # every bowl step's box is the reader's, its sides the label's
+        assert (heads["box"] == np.array([100, 100, 130, 130], np.float32)).all()
+        assert (heads["grip"] == np.array([60, 115], np.float32)).all()
+    assert len(heads["sides"]) <= len(labels["sides"])  # only the bowl's steps: one object seen
+    assert with_layout({ecot.GRIPPER: "[1, 2, 3, 4]"}, Layout((), None))[ecot.GRIPPER] == ""
+
+    ckpt = make_twin(tmp_path / "ckpt", proprio=True)
+    with pytest.raises(ValueError, match="no layout heads"):
+        HeadsReader(ckpt, tmp_path / "cache")
+    cfg = json.loads((ckpt / "config.json").read_text())["twin"]
+    LayoutHeads(cfg["vision_width"], ["a bowl", "a plate", "the gripper"],
+                cfg["image_size_px"] // cfg["patch_px"]).save(ckpt)
+    reader = HeadsReader(ckpt, tmp_path / "cache", progress=False)
+    first = reader.of_file(files[0])
+    assert len(first) == frames and reader.read_frames == frames
+    assert all(isinstance(lay, Layout) for lay in first)
+    again = HeadsReader(ckpt, tmp_path / "cache", progress=False)
+    assert again.of_file(files[0]) == first and again.read_frames == 0  # from the cache
+    args = Namespace(data=str(demos), checkpoint=str(ckpt), steps=20, batch_size=64, lr=3e-3,
+                     noise_px=2.0, val_episodes=1, seed=0, no_progress=True, boxes="heads",
+                     heads_cache=str(tmp_path / "cache"), test="")
+    code = run(args)  # random heads may list no bowl anywhere: refused with the reason, or fitted
+    if code == 0:
+        assert json.loads((ckpt / "config.json").read_text())["relation"]["boxes"] == "heads"
+    else:
+        assert code == 2

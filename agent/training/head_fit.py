@@ -18,13 +18,18 @@ from agent.reasoner.models.relation import fit_image_axes
 from .data import episode_files
 
 
-def recorded_steps(paths):
-    """(the trace's {tag: text}, the arm's state) of every recorded step in these files."""
+def recorded_steps(paths, reader=None):
+    """(the trace's {tag: text}, the arm's state) of every recorded step in these files. With
+    `reader` (heads_read.HeadsReader: `--boxes heads`) the trace's VISIBLE OBJECTS and GRIPPER
+    POSITION are the layout heads' reading of the step's frame, the rest the label's."""
     import pyarrow.parquet as pq
+    from .heads_read import with_layout
     for path in paths:
         t = pq.read_table(path, columns=["reasoning", "observation.state"]).to_pydict()
-        for reasoning, state in zip(t["reasoning"], t["observation.state"]):
-            yield dict(ecot.parse_trace(reasoning).steps), state
+        layouts = reader.of_file(path) if reader is not None else None
+        for i, (reasoning, state) in enumerate(zip(t["reasoning"], t["observation.state"])):
+            trace = dict(ecot.parse_trace(reasoning).steps)
+            yield (trace if layouts is None else with_layout(trace, layouts[i])), state
 
 
 def image_axes(paths) -> np.ndarray | None:
@@ -110,6 +115,13 @@ def add_fit_arguments(p, steps: int = 3000, lr: float = 3e-3) -> None:
     p.add_argument("--test", default="",
                    help="recorded directories scored whole (held-out layouts), comma-separated")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--boxes", choices=("labels", "heads"), default="labels",
+                   help="the boxes and gripper point the head is fitted and scored on: the "
+                        "labels' (jittered by --noise-px), or the checkpoint's layout heads' "
+                        "reading of each frame, as deployed (agent/training/heads_read.py)")
+    p.add_argument("--heads-cache", default=None,
+                   help="with --boxes heads: where the frames' readings are cached (default: "
+                        "the agent's cache dir, heads-read/)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -123,7 +135,8 @@ def fit_arguments_error(args) -> str | None:
 def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: str,
             extra: dict | None = None) -> int:
     """A head fit's command: checks, the examples of the training and held-out episodes
-    (`examples(files, image_from_tcp) -> dict of arrays`, `count_key` one of them), `fit(train,
+    (`examples(files, image_from_tcp, reader) -> dict of arrays`, `count_key` one of them;
+    `reader`: the layout heads' reading with `--boxes heads`, else None), `fit(train,
     steps, batch, lr, noise_px, seed, progress, image_from_tcp) -> head`, its `scores(head,
     examples)` on the held-out and the `--test` episodes, written with the head into the
     checkpoint and printed as JSON (with `extra`, the fit's own settings)."""
@@ -133,9 +146,13 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
     if isinstance(splits, str):
         print(f"error: {splits}", file=sys.stderr)
         return 2
-    axes = image_axes([f for fit_files, _ in splits for f in fit_files])
-    train = concat([examples(fit_files, axes) for fit_files, _ in splits])
-    val_parts = [examples(held, axes) for _, held in splits if held]
+    axes = image_axes([f for fit_files, _ in splits for f in fit_files])  # the labels' camera
+    reader = None
+    if getattr(args, "boxes", "labels") == "heads":
+        from .heads_read import HeadsReader
+        reader = HeadsReader(ckpt, args.heads_cache, progress=not args.no_progress)
+    train = concat([examples(fit_files, axes, reader) for fit_files, _ in splits])
+    val_parts = [examples(held, axes, reader) for _, held in splits if held]
     if not len(train[count_key]):
         print(f"error: --data {args.data}: {none_error}", file=sys.stderr)
         return 2
@@ -143,11 +160,12 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
                not args.no_progress, axes)
     val = concat(val_parts) if val_parts else None
     result = {"data": args.data, "examples": int(len(train[count_key])), "steps": args.steps,
-              "noise_px": args.noise_px, "seed": args.seed, **(extra or {}),
+              "noise_px": args.noise_px, "seed": args.seed,
+              "boxes": getattr(args, "boxes", "labels"), **(extra or {}),
               "val_examples": int(len(val[count_key])) if val is not None else 0,
               "val": scores(head, val) if val is not None and len(val[count_key]) else None}
     for d in (p.strip() for p in getattr(args, "test", "").split(",") if p.strip()):
-        ex = examples(episode_files(d), axes)
+        ex = examples(episode_files(d), axes, reader)
         result.setdefault("test", {})[d] = {"examples": int(len(ex[count_key])),
                                             **(scores(head, ex) if len(ex[count_key]) else {})}
     head.save(ckpt, result)

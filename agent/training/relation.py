@@ -26,12 +26,12 @@ from agent.reasoner.models.relation import SAID, RelationHead, features, pick_bo
 from .head_fit import add_fit_arguments, fit_main, recorded_steps, run_fit, train_head
 
 
-def examples(paths, image_from_tcp=None) -> dict[str, np.ndarray]:
+def examples(paths, image_from_tcp=None, reader=None) -> dict[str, np.ndarray]:
     """The relation examples of these episode files: arrays `box` [N, 4], `grip` [N, 2],
     `tcp` [N, 3], `carry` [N], `sides` [N, axes] (0: negative, 1: neither, 2: positive).
     With `image_from_tcp`, the twin-spatial steps' phrases pick their box too (`pick_box`)."""
     out: dict[str, list] = {k: [] for k in ("box", "grip", "tcp", "carry", "sides")}
-    for trace, state in recorded_steps(paths):
+    for trace, state in recorded_steps(paths, reader):
         said = SAID.match(trace.get(ecot.MOVE_REASONING, ""))
         target = target_of(trace.get(ecot.SUBTASK, ""))
         points = ecot.parse_gripper(trace.get(ecot.GRIPPER, ""))

@@ -29,12 +29,12 @@ from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 from .head_fit import add_fit_arguments, fit_main, recorded_steps, run_fit, train_head
 
 
-def examples(paths, image_from_tcp=None) -> dict[str, np.ndarray]:
+def examples(paths, image_from_tcp=None, reader=None) -> dict[str, np.ndarray]:
     """The stage examples of these episode files: `StageInput`'s arrays [N, ...] and `slot`
     [N] (stage * MAX_STEPS + step)."""
     rows: list[StageInput] = []
     slots: list[int] = []
-    for trace, state in recorded_steps(paths):
+    for trace, state in recorded_steps(paths, reader):
         stages = parse_plan(trace.get(ecot.PLAN, ""))
         points = ecot.parse_gripper(trace.get(ecot.GRIPPER, ""))
         index = flat_index(stages, trace.get(ecot.SUBTASK, "")) if stages else None
