@@ -6,13 +6,15 @@ that reads the hand's opening from the frame or the arm's state can flip its han
 near a boundary it learned from that opening: twin-v4's stage head reads a hand closed on
 nothing above the object (opening 0.02) as "Move to the X" and opens it, the same hand opening
 through 0.24 as "Grasp the X" and closes it, and each step's action undoes the other's ("move
-up" / "move down", 7 of the in-process loop's 30 failures; docs/training.md, session 45). With
+up" / "move down", 7 of its 30 failures in the in-process loop; docs/training.md, session 45). With
 `hold_steps` = n > 1 the action keeps the hand it changed to for the n - 1 steps after the
 change, whatever the policy decodes, so the hand finishes its motion and the next frame shows
 it done; n = 0 or 1: each step's hand as decoded.
 
 Only the hand: the motion, and the trace the action was conditioned on, are the policy's own.
-One per reasoner: `reset()` at a new episode. Pure Python (the robot side).
+`Reasoner.decide` applies it to every action; the worker's `policy.hand: move` (handmove.py)
+comes after, so a hand MOVE names wins. One per reasoner: `reset()` at a new episode. Pure
+Python (the robot side).
 """
 
 from __future__ import annotations
