@@ -108,9 +108,5 @@ def test_build_reasoner_holds_the_decided_hand_and_reset_clears_it(tmp_path):
 
 
 def test_the_hold_is_torch_free():
-    import subprocess
-    import sys
-    code = ("import sys, agent.reasoner.handhold; "
-            "assert 'torch' not in sys.modules, 'torch imported'")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stderr[-500:]
+    from torchfree import torch_free_error
+    assert torch_free_error("agent.reasoner.handhold") == ""

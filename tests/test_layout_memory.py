@@ -108,9 +108,5 @@ def test_build_reasoner_gives_the_scheduler_the_specs_memory(tmp_path):
 
 
 def test_the_memory_and_the_layout_are_torch_free():
-    import subprocess
-    import sys
-    code = ("import sys, agent.reasoner.layoutmemory, agent.reasoner.layouts; "
-            "assert 'torch' not in sys.modules, 'torch imported'")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stderr[-500:]
+    from torchfree import torch_free_error
+    assert torch_free_error("agent.reasoner.layoutmemory", "agent.reasoner.layouts") == ""
