@@ -102,6 +102,15 @@ def load_stats(path: str | Path, unnorm_key: str = "") -> ActionStats:
     return ActionStats.from_dict(data[unnorm_key]["action"])
 
 
+def as_delta7(delta) -> tuple[float, ...]:
+    """`delta` as the 7 floats an action is (dx, dy, dz, rx, ry, rz, gripper); ValueError for
+    any other length."""
+    d = tuple(float(x) for x in delta)
+    if len(d) != 7:
+        raise ValueError(f"an action is 7 values (dx, dy, dz, rx, ry, rz, gripper); got {len(d)}")
+    return d
+
+
 def gripper_to_open01(value: float) -> float:
     """OpenVLA's gripper is 1 = open after un-normalisation (Bridge: [0, 1] from the bins'
     [-1, 1] range mapped by the data); clip to [0, 1] for the Action message."""

@@ -13,11 +13,13 @@ it done; n = 0 or 1: each step's hand as decoded.
 
 Only the hand: the motion, and the trace the action was conditioned on, are the policy's own.
 `Reasoner.decide` applies it to every action; the worker's `policy.hand: move` (handmove.py)
-comes after, so a hand MOVE names wins. One per reasoner: `reset()` at a new episode. Pure
-Python (the robot side).
+comes after, so a hand MOVE names wins. One per reasoner: `reset()` at a new episode.
+Torch-free (the robot side).
 """
 
 from __future__ import annotations
+
+from .actions import as_delta7
 
 MAX_HOLD_STEPS = 15  # 3 s at 5 Hz: the gripper's whole stroke many times over
 OPEN_ABOVE = 0.5     # the action's hand: 0 closed .. 1 open (agent/reasoner/actions.py)
@@ -39,9 +41,7 @@ class HandHold:
 
     def apply(self, delta: tuple[float, ...]) -> tuple[float, ...]:
         """`delta` (dx, dy, dz, rx, ry, rz, hand) with its hand held, if a change is held."""
-        d = tuple(float(x) for x in delta)
-        if len(d) != 7:
-            raise ValueError(f"an action is 7 values (dx, dy, dz, rx, ry, rz, gripper); got {len(d)}")
+        d = as_delta7(delta)
         if self.hold_steps <= 1:
             return d
         is_open = d[6] > OPEN_ABOVE

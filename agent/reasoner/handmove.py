@@ -16,10 +16,12 @@ as ECoT's is meant to be; the safety filter sees the result as any other action.
     hand: policy   the hand as the policy decoded it (default)
           move     as the trace's MOVE names it, where it names it
 
-Pure Python (the robot side).
+Torch-free (the robot side).
 """
 
 from __future__ import annotations
+
+from .actions import as_delta7
 
 HAND_MODES = ("policy", "move")
 CLOSED, OPEN = 0.0, 1.0  # the action's hand: 0 closed .. 1 open (agent/reasoner/actions.py)
@@ -38,8 +40,6 @@ def named_hand(move: str | None) -> float | None:
 
 def hand_from_move(delta, move: str | None) -> tuple[float, ...]:
     """`delta` (dx, dy, dz, rx, ry, rz, hand) with its hand set as `move` names it."""
-    d = tuple(float(x) for x in delta)
-    if len(d) != 7:
-        raise ValueError(f"an action is 7 values (dx, dy, dz, rx, ry, rz, gripper); got {len(d)}")
+    d = as_delta7(delta)
     hand = named_hand(move)
     return d if hand is None else d[:6] + (hand,)

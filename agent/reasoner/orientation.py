@@ -21,6 +21,8 @@ import numpy as np
 
 from safety.rotation import canonical_quat, rotvec_between
 
+from .actions import as_delta7
+
 ROTATION_MODES = ("auto", "policy", "hold")
 # The ready pose's TCP orientation (x, y, z, w): pointing down, x forward. The Panda's ready
 # joint configuration (q = 0, -pi/4, 0, -3pi/4, 0, pi/2, pi/4) gives it, and the twin's
@@ -53,9 +55,7 @@ def held(delta, quat_xyzw) -> tuple[float, ...]:
     """`delta` (dx, dy, dz, rx, ry, rz, gripper) with its rotation replaced by the hold's step
     from the arm's orientation `quat_xyzw`; with no usable orientation (None, not finite), by
     no turn at all. Translation and gripper are the policy's."""
-    d = tuple(float(x) for x in delta)
-    if len(d) != 7:
-        raise ValueError(f"an action is 7 values (dx, dy, dz, rx, ry, rz, gripper); got {len(d)}")
+    d = as_delta7(delta)
     try:
         r = tuple(float(x) for x in hold_step(canonical_quat(quat_xyzw)))
     except (TypeError, ValueError):  # None, not 4 values, zero-length or not finite

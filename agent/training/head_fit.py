@@ -147,8 +147,8 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
         print(f"error: {splits}", file=sys.stderr)
         return 2
     axes = image_axes([f for fit_files, _ in splits for f in fit_files])  # the labels' camera
-    reader = None
-    if getattr(args, "boxes", "labels") == "heads":
+    boxes, reader = getattr(args, "boxes", "labels"), None
+    if boxes == "heads":
         from .heads_read import HeadsReader
         reader = HeadsReader(ckpt, args.heads_cache, progress=not args.no_progress)
     train = concat([examples(fit_files, axes, reader) for fit_files, _ in splits])
@@ -161,7 +161,7 @@ def run_fit(args, name: str, examples, count_key: str, fit, scores, none_error: 
     val = concat(val_parts) if val_parts else None
     result = {"data": args.data, "examples": int(len(train[count_key])), "steps": args.steps,
               "noise_px": args.noise_px, "seed": args.seed,
-              "boxes": getattr(args, "boxes", "labels"), **(extra or {}),
+              "boxes": boxes, **(extra or {}),
               "val_examples": int(len(val[count_key])) if val is not None else 0,
               "val": scores(head, val) if val is not None and len(val[count_key]) else None}
     for d in (p.strip() for p in getattr(args, "test", "").split(",") if p.strip()):
