@@ -188,7 +188,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
     noisy = job.noise and actor is None  # a policy rollout is perturbed by the policy
     result = run_episode(sim, expert, max_sim_s=limit_s, params=StreamParams(policy_hz=POLICY_HZ),
                          noise=NOISE_KINDS[job.noise_kind]() if noisy else None,
-                         observer=observe, actor=actor)
+                         observer=observe, actor=actor,
+                         **({"timing": w.policy.timing()} if actor is not None else {}))
     if not records or (actor is None and not result.success):
         return None
     # GRIPPER POSITION's next points: where the expert's labels lead, wherever someone else (a
@@ -219,6 +220,9 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                    **({"hand_hold_steps": w.policy.hand_hold_steps,
                        "hands_held": actor.reasoner.hand_hold.held_steps}
                       if w.policy.hand_hold_steps > 1 else {}),
+                   **({"policy_latency_s": w.policy.latency_s,
+                       "policy_settle_s": w.policy.settle_s}
+                      if w.policy.latency_s or w.policy.settle_s else {}),
                    "policy_steps": actor.policy_steps, "expert_steps": actor.expert_steps,
                    "success": result.success}
                   if actor is not None else {})})
@@ -343,7 +347,8 @@ def policy_spec(args):
         raise ValueError(f"--policy-mode {args.policy_mode!r}: choose one of {sorted(SCHEDULERS)}")
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
                       args.force_upto, args.policy_rotation, args.layout_memory,
-                      args.stage_confirm_steps, args.hand_hold_steps)
+                      args.stage_confirm_steps, args.hand_hold_steps,
+                      args.policy_latency_s, args.policy_settle_s)
 
 
 def main(argv=None) -> int:

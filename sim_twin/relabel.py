@@ -37,6 +37,10 @@ class PolicySpec:
     stage_confirm_steps: int = 1
     # The agent's `policy.hand_hold_steps` (agent/reasoner/handhold.py; 0 or 1: off).
     hand_hold_steps: int = 0
+    # The agent's schedule replayed in simulated time (rollout.AgentTiming): the action applied
+    # this long after its frame, and the next frame this long after that (0, 0: lockstep).
+    latency_s: float = 0.0
+    settle_s: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
@@ -59,10 +63,16 @@ class PolicySpec:
         if not 0 <= self.hand_hold_steps <= MAX_HOLD_STEPS:
             raise ValueError(f"--hand-hold-steps {self.hand_hold_steps}: must be within "
                              f"0..{MAX_HOLD_STEPS} steps (0 or 1: off)")
+        self.timing()  # its range checks
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
                              f"{', '.join(TAGS[:-1])}")
+
+
+    def timing(self):
+        from .rollout import AgentTiming
+        return AgentTiming(self.latency_s, self.settle_s)
 
 
 def load_reasoner(spec: PolicySpec):

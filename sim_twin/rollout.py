@@ -18,7 +18,16 @@ rollout's.
 Start pushes (`StartParams`, session 15): every approach starts from the same ready pose, so a
 policy's first, wrong-sided moves take it where no demonstration went. A start-pushed episode
 begins with one drift from the first step (a steady 1-2 cm a step, mostly sideways, for 3-8
-steps), and the expert's labels bring it back: the approach then starts from many places."""
+steps), and the expert's labels bring it back: the approach then starts from many places.
+
+The agent's timing (`AgentTiming`, session 46): through the agent a CPU policy acts on a frame
+a whole inference after it was captured, and its next frame is captured as the action is
+published; here each step acts on the frame of its own tick. `AgentTiming(latency_s, settle_s)`
+replays the agent's schedule in simulated time: the action is applied `latency_s` after its
+frame (the arm going on towards the previous goal meanwhile, as the executor holds it), and
+the next frame is taken `settle_s` after that (the worker's `policy.settle_s`), or a policy
+period after the last, whichever is later. A diagnostic of the policy under its deployed
+latency, deterministic where the agent's real-time runs are not."""
 
 from __future__ import annotations
 
@@ -138,6 +147,32 @@ class Perturber:
         return np.r_[action[:3] + self.offset, action[3:]]
 
 
+@dataclass(frozen=True)
+class AgentTiming:
+    """The agent's schedule, in simulated seconds (module docstring); 0 and 0: each action is
+    applied on its frame's tick, the recorder's own timing."""
+    latency_s: float = 0.0   # frame capture to the action's application (the inference)
+    settle_s: float = 0.0    # the action's application to the next frame (policy.settle_s)
+
+    def __post_init__(self):
+        if not 0.0 <= self.latency_s <= MAX_LATENCY_S:
+            raise ValueError(f"--policy-latency-s {self.latency_s}: must be within "
+                             f"0..{MAX_LATENCY_S} s")
+        if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
+            raise ValueError(f"--policy-settle-s {self.settle_s}: must be within "
+                             f"0..{MAX_SETTLE_S} s (the agent's policy.settle_s range)")
+
+    def ticks(self, stream_hz: float, ticks_per_action: int) -> tuple[int, int]:
+        """(frame to application, frame to the next frame), in stream ticks."""
+        latency = round(self.latency_s * stream_hz)
+        return latency, max(ticks_per_action, latency + round(self.settle_s * stream_hz))
+
+
+# The agent's executor drops an action older than its TTL (at most safety's 2 s stop), and
+# its policy.settle_s is at most 1 s (agent/config.py).
+MAX_LATENCY_S, MAX_SETTLE_S = 2.0, 1.0
+
+
 @dataclass
 class Rollout:
     success: bool
@@ -151,14 +186,17 @@ class Rollout:
 def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
                 params: StreamParams = StreamParams(),
                 noise: NoiseParams | DriftParams | None = None,
-                observer=None, actor=None, sync: bool = False) -> Rollout:
-    """Runs one episode from the sim's current layout until success or `max_sim_s`.
+                observer=None, actor=None, sync: bool = False,
+                timing: AgentTiming = AgentTiming()) -> Rollout:
+    """Runs one episode from the sim's current layout until success or its policy steps
+    (`max_sim_s` at `params.policy_hz`) are spent.
 
     `observer(step, state, label, executed)` is called at every policy step, before the action
     is applied (the recorder renders the frame there); not at the final, successful state.
     `actor(step, state, label)`: the action to execute instead of the expert's label (a policy
     being relabelled by the expert, DAgger-style); the label is still the expert's, its phase
-    read from the state each step (`Expert.sync`; `sync=True` does that without an actor)."""
+    read from the state each step (`Expert.sync`; `sync=True` does that without an actor).
+    `timing`: when each action is applied and the next frame taken (`AgentTiming`)."""
     expert.reset()
     perturb = Perturber(noise, sim.seed) if noise is not None else None
     sync = sync or (noise is not None and noise.sync)
@@ -169,26 +207,37 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
     current, goal = start.copy(), start.copy()
     steps_per_tick = round(1.0 / (params.stream_hz * sim.dt_s))
     ticks_per_action = round(params.stream_hz / params.policy_hz)
+    latency_ticks, frame_ticks = timing.ticks(params.stream_hz, ticks_per_action)
+    max_steps = int(max_sim_s * params.policy_hz)
     gripper_open, seq, refused, t0 = None, 0, 0, sim.data.time
-    for tick in range(int(max_sim_s * params.stream_hz)):
+    step, tick, next_frame, pending = 0, 0, 0, None  # pending: (tick to apply it, action)
+    while True:
         measured = sim.reading().pose
-        if tick % ticks_per_action == 0:
+        if pending is not None and tick == pending[0]:  # the last frame's action, due now
+            goal, gripper_open = _apply(sim, pending[1], measured, gripper_open, params)
+            pending = None
+        if tick == next_frame:
+            if step == max_steps:
+                break
             state = twin_state(sim)
             if state.success:
-                return Rollout(True, tick // ticks_per_action, sim.data.time - t0, refused,
-                               expert.attempts, perturbed)
+                return Rollout(True, step, sim.data.time - t0, refused, expert.attempts,
+                               perturbed)
             if actor is not None or sync:
                 expert.sync(state)  # someone else drives: the machine's phase may be stale
             label = expert.act(state)
             if actor is not None:
-                action = actor(tick // ticks_per_action, state, label)  # `label` if the expert acts
+                action = actor(step, state, label)  # `label` if the expert acts
             else:
                 action = perturb(expert.phase, label) if perturb is not None else label
             perturbed += int(action is not label)
             if observer is not None:
-                observer(tick // ticks_per_action, state, label, action)
-            goal = np.r_[measured[:3] + action[:3], compose_rotvec(measured[3:], action[3:6])]
-            gripper_open = _gripper(sim, action[6] > 0.5, gripper_open, params)
+                observer(step, state, label, action)
+            pending = (tick + latency_ticks, action)
+            next_frame, step = tick + frame_ticks, step + 1
+        if pending is not None and tick == pending[0]:  # latency_s 0: on its frame's tick
+            goal, gripper_open = _apply(sim, pending[1], measured, gripper_open, params)
+            pending = None
         current = cartesian_step(current, goal, measured, params.max_velocity_mps,
                                  params.max_angular_velocity_radps, params.lead_m,
                                  params.angular_lead_rad, params.stream_hz)
@@ -199,8 +248,15 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
         else:
             refused += 1
         sim.step(steps_per_tick)
-    return Rollout(False, int(max_sim_s * params.policy_hz), sim.data.time - t0, refused,
-                   expert.attempts, perturbed)
+        tick += 1
+    return Rollout(False, max_steps, sim.data.time - t0, refused, expert.attempts, perturbed)
+
+
+def _apply(sim: TwinSim, action, measured, gripper_open, params: StreamParams):
+    """The goal for `action` from the TCP measured now (as the executor applies it), and the
+    hand commanded."""
+    goal = np.r_[measured[:3] + action[:3], compose_rotvec(measured[3:], action[3:6])]
+    return goal, _gripper(sim, action[6] > 0.5, gripper_open, params)
 
 
 def _gripper(sim: TwinSim, want_open: bool, is_open, params: StreamParams):

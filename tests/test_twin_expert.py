@@ -55,6 +55,34 @@ def test_expert_solves_the_green_variant(model):
     assert run_episode(sim, Expert(), max_sim_s=30.0).success
 
 
+def test_the_agents_timing_applies_each_action_late_and_spaces_the_frames(model):
+    """AgentTiming: the action is applied `latency_s` after its frame (the arm has not moved on
+    it by the next frame when that comes first), frames come `latency_s + settle_s` apart (or a
+    policy period, whichever is longer), and the step budget is kept whatever the timing."""
+    from sim_twin.rollout import AgentTiming
+    runs = {}
+    for timing in (AgentTiming(), AgentTiming(latency_s=0.3), AgentTiming(0.3, 0.2),
+                   AgentTiming(settle_s=0.1)):
+        sim, seen = TwinSim(model, TASKS["pick_place_cube"], 1), []
+        result = run_episode(sim, Expert(), max_sim_s=1.0, timing=timing,
+                             actor=lambda step, state, label: np.r_[0.02, 0, 0, 0, 0, 0, 1.0],
+                             observer=lambda step, state, label, executed: seen.append(
+                                 (sim.data.time, state.ee_pose[0])))
+        assert not result.success and result.policy_steps == 5 and len(seen) == 5
+        times, xs = np.array(seen).T
+        runs[timing] = np.diff(times), xs - xs[0]
+    gaps, moved = runs[AgentTiming()]
+    assert gaps == pytest.approx(0.2) and moved[1] > 0.003  # on its tick: moving by the next
+    gaps, moved = runs[AgentTiming(latency_s=0.3)]
+    assert gaps == pytest.approx(0.3) and abs(moved[1]) < 0.001 and moved[3] > 0.02
+    assert runs[AgentTiming(0.3, 0.2)][0] == pytest.approx(0.5)
+    assert runs[AgentTiming(settle_s=0.1)][0] == pytest.approx(0.2)  # within a policy period
+    for bad, words in (({"latency_s": 2.5}, "--policy-latency-s 2.5"),
+                       ({"settle_s": -0.1}, "--policy-settle-s -0.1")):
+        with pytest.raises(ValueError, match=words):
+            AgentTiming(**bad)
+
+
 def test_grasp_yaw_folds_to_a_quarter_turn():
     assert grasp_yaw(0.0) == pytest.approx(0.0)
     assert grasp_yaw(np.pi / 2 + 0.1) == pytest.approx(0.1)

@@ -127,6 +127,15 @@ def add_policy_arguments(parser) -> None:
     parser.add_argument("--hand-hold-steps", type=int, default=PolicySpec.hand_hold_steps,
                         metavar="STEPS",
                         help="with --policy: the agent's policy.hand_hold_steps (0 or 1: off)")
+    parser.add_argument("--policy-latency-s", type=float, default=PolicySpec.latency_s,
+                        metavar="S",
+                        help="with --policy: each action is applied S simulated seconds after "
+                             "its frame, as through the agent on a CPU (the arm goes on meanwhile; "
+                             "0: on the frame's own tick)")
+    parser.add_argument("--policy-settle-s", type=float, default=PolicySpec.settle_s,
+                        metavar="S",
+                        help="with --policy and --policy-latency-s: the next frame S seconds "
+                             "after the action is applied, as the agent's policy.settle_s")
 
 
 def _twin_module(name: str):
