@@ -134,8 +134,8 @@ def add_policy_arguments(parser) -> None:
                              "0: on the frame's own tick)")
     parser.add_argument("--policy-settle-s", type=float, default=PolicySpec.settle_s,
                         metavar="S",
-                        help="with --policy and --policy-latency-s: the next frame S seconds "
-                             "after the action is applied, as the agent's policy.settle_s")
+                        help="with --policy: the next frame at least S seconds after the "
+                             "action is applied, as the agent's policy.settle_s")
 
 
 def _twin_module(name: str):
