@@ -69,8 +69,8 @@ class PolicySpec:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
                              f"{', '.join(TAGS[:-1])}")
 
-
     def timing(self):
+        """The rollout's schedule (`rollout.AgentTiming`, which checks the ranges)."""
         from .rollout import AgentTiming
         return AgentTiming(self.latency_s, self.settle_s)
 
