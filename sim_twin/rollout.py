@@ -31,6 +31,7 @@ latency, deterministic where the agent's real-time runs are not."""
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -210,12 +211,10 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
     latency_ticks, frame_ticks = timing.ticks(params.stream_hz, ticks_per_action)
     max_steps = int(max_sim_s * params.policy_hz)
     gripper_open, seq, refused, t0 = None, 0, 0, sim.data.time
-    step, tick, next_frame, pending = 0, 0, 0, None  # pending: (tick to apply it, action)
+    step, tick, next_frame = 0, 0, 0
+    pending = collections.deque()  # (tick to apply it, action): at most the last two frames'
     while True:
         measured = sim.reading().pose
-        if pending is not None and tick == pending[0]:  # the last frame's action, due now
-            goal, gripper_open = _apply(sim, pending[1], measured, gripper_open, params)
-            pending = None
         if tick == next_frame:
             if step == max_steps:
                 break
@@ -233,11 +232,10 @@ def run_episode(sim: TwinSim, expert: Expert, max_sim_s: float = 40.0,
             perturbed += int(action is not label)
             if observer is not None:
                 observer(step, state, label, action)
-            pending = (tick + latency_ticks, action)
+            pending.append((tick + latency_ticks, action))
             next_frame, step = tick + frame_ticks, step + 1
-        if pending is not None and tick == pending[0]:  # latency_s 0: on its frame's tick
-            goal, gripper_open = _apply(sim, pending[1], measured, gripper_open, params)
-            pending = None
+        while pending and pending[0][0] == tick:  # latency_s 0: on its own frame's tick
+            goal, gripper_open = _apply(sim, pending.popleft()[1], measured, gripper_open, params)
         current = cartesian_step(current, goal, measured, params.max_velocity_mps,
                                  params.max_angular_velocity_radps, params.lead_m,
                                  params.angular_lead_rad, params.stream_hz)
