@@ -220,6 +220,8 @@ def _record(job: RecordJob, seed: int) -> EpisodeData | None:
                    **({"hand_hold_steps": w.policy.hand_hold_steps,
                        "hands_held": actor.reasoner.hand_hold.held_steps}
                       if w.policy.hand_hold_steps > 1 else {}),
+                   **({"heads_shift_px": w.policy.heads_shift_px}
+                      if w.policy.heads_shift_px else {}),
                    **({"policy_latency_s": w.policy.latency_s,
                        "policy_settle_s": w.policy.settle_s}
                       if w.policy.latency_s or w.policy.settle_s else {}),
@@ -348,7 +350,7 @@ def policy_spec(args):
     return PolicySpec(args.policy, args.policy_mode, args.expert_prob, args.stage_s,
                       args.force_upto, args.policy_rotation, args.layout_memory,
                       args.stage_confirm_steps, args.hand_hold_steps,
-                      args.policy_latency_s, args.policy_settle_s)
+                      args.policy_latency_s, args.policy_settle_s, args.heads_shift_px)
 
 
 def main(argv=None) -> int:

@@ -41,6 +41,8 @@ class PolicySpec:
     # this long after its frame, and the next frame this long after that (0, 0: lockstep).
     latency_s: float = 0.0
     settle_s: float = 0.0
+    # The agent's `policy.heads_shift_px` (agent/reasoner/layoutshift.py; 0: off).
+    heads_shift_px: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.expert_prob <= 1.0:
@@ -64,6 +66,10 @@ class PolicySpec:
             raise ValueError(f"--hand-hold-steps {self.hand_hold_steps}: must be within "
                              f"0..{MAX_HOLD_STEPS} steps (0 or 1: off)")
         self.timing()  # its range checks
+        from agent.reasoner.layoutshift import MAX_SHIFT_PX
+        if not 0 <= self.heads_shift_px <= MAX_SHIFT_PX:
+            raise ValueError(f"--heads-shift-px {self.heads_shift_px}: must be within "
+                             f"0..{MAX_SHIFT_PX} px (0: off)")
         from agent.reasoner.ecot import TAGS
         if self.force_upto and self.force_upto not in TAGS[:-1]:
             raise ValueError(f"--force-upto {self.force_upto!r}: a reasoning tag, one of "
@@ -83,7 +89,8 @@ def load_reasoner(spec: PolicySpec):
                                        mode=spec.mode,
                                        layout_memory_frames=spec.layout_memory_frames,
                                        stage_confirm_steps=spec.stage_confirm_steps,
-                                       hand_hold_steps=spec.hand_hold_steps))
+                                       hand_hold_steps=spec.hand_hold_steps,
+                                       heads_shift_px=spec.heads_shift_px))
 
 
 class PolicyActor:

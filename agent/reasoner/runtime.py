@@ -34,6 +34,7 @@ class ReasonerSpec:
     stage_confirm_steps: int = 1  # frames the stage head's new step must hold (stagehold.py)
     layout_memory_frames: int = 0  # the layout heads' objects kept across frames (layoutmemory.py)
     hand_hold_steps: int = 0    # steps a changed hand is kept (handhold.py; 0 or 1: off)
+    heads_shift_px: int = 0     # the layout heads read over shifted copies too (layoutshift.py)
 
     @property
     def dtype(self) -> str:
@@ -105,7 +106,7 @@ def build_reasoner(spec: ReasonerSpec, policy=None, engine=None) -> Reasoner:
         if quantize and spec.device == "cuda":
             quantize = "bnb8"
         policy = load_policy(path, spec.dtype, spec.device, spec.unnorm_key, quantize,
-                             layout_heads=spec.layout_heads)
+                             layout_heads=spec.layout_heads, heads_shift_px=spec.heads_shift_px)
     engine = engine or make_engine(spec.engine, policy)
     force = policy.random_init if spec.force_budget is None else spec.force_budget
     if force:
@@ -122,5 +123,5 @@ def spec_from_config(cfg) -> ReasonerSpec:
                         unnorm_key=p.unnorm_key, layout_heads=p.layout_heads,
                         stage_confirm_steps=p.stage_confirm_steps,
                         layout_memory_frames=p.layout_memory_frames,
-                        hand_hold_steps=p.hand_hold_steps,
+                        hand_hold_steps=p.hand_hold_steps, heads_shift_px=p.heads_shift_px,
                         cache_dir=str(Path(cfg.logger.dir) / "cache"))

@@ -123,6 +123,9 @@ class PolicyModel:
     # The layout heads' reader (models/heads.py): a 224x224x3 uint8 frame -> its `Layout`;
     # None: the decoder writes VISIBLE OBJECTS and GRIPPER POSITION itself.
     read_layout: object = None
+    # (moves) -> a reader like read_layout over the frame and its copies moved by the moves,
+    # fused (agent/reasoner/layoutshift.py; `policy.heads_shift_px`); None without layout heads.
+    read_shifted: object = None
     # GRIPPER POSITION's points as trained (config.json's "gripper_points"; 0: the recorded
     # path). With 1 the heads write that step whole, else its opening.
     gripper_points: int = 0

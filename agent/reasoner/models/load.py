@@ -16,6 +16,7 @@ import torch
 from .. import ecot
 from ..actions import ActionTokenizer, load_stats
 from ..tokenizer import tag_token_ids
+from ..layouts import LABEL_PX
 from .base import PolicyModel, wrap_embeddings
 
 DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16,
@@ -37,19 +38,30 @@ def layout_of(ckpt: Path) -> str:
 
 
 def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
-                unnorm_key: str = "", quantize: str = "", layout_heads: bool = True) -> PolicyModel:
+                unnorm_key: str = "", quantize: str = "", layout_heads: bool = True,
+                heads_shift_px: int = 0) -> PolicyModel:
     """The policy in directory `path`; `quantize`: "" | "int8" (CPU dynamic) | "bnb8" (GPU);
     `layout_heads`: a twin checkpoint's layout heads, where it has them, write VISIBLE OBJECTS
-    and the gripper's first point (`PolicyModel.read_layout`)."""
+    and the gripper's first point (`PolicyModel.read_layout`); `heads_shift_px`: they read the
+    frame and eight copies shifted this many pixels, their places averaged (layoutshift.py;
+    0: the frame alone)."""
     offline()
     ckpt = Path(path)
     if not (ckpt / "config.json").is_file():
         raise FileNotFoundError(f"{ckpt}: no config.json; policy.model must be a checkpoint "
                                 "directory (HF layout), `twin` or `tiny`")
+    from ..layoutshift import grid_moves
+    moves = grid_moves(heads_shift_px)  # the range checked before the weights load
     loader = LOADERS[layout_of(ckpt)]
     policy = loader(ckpt, DTYPES[dtype], device, quantize)
     if not layout_heads:
         policy.read_layout, policy.relate, policy.stage = None, None, None
+    if len(moves) > 1:
+        if policy.read_layout is None or policy.read_shifted is None:
+            raise ValueError(f"policy.heads_shift_px {heads_shift_px}: {ckpt.name} has no layout "
+                             "heads reading the frame (or policy.layout_heads is false); set it "
+                             "to 0")
+        policy.read_layout = policy.read_shifted(moves)
     stats_file = ckpt / "dataset_statistics.json"
     policy.stats = load_stats(stats_file, unnorm_key) if stats_file.is_file() else None
     policy.tag_ids = tag_token_ids(policy.tokenizer)
@@ -121,6 +133,19 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
     def read_layout(rgb: np.ndarray):
         return heads.read(tower(rgb)[0].cpu())
 
+    def read_shifted(moves: list[tuple[int, int]]):
+        """read_layout over the frame and its copies moved by `moves[1:]`, fused (layoutshift.py);
+        the frame's own tokens are the encoder's (one tower pass for them)."""
+        from ..layoutshift import fuse, shift_image
+
+        def read(rgb: np.ndarray):
+            copies = torch.cat([preprocess(shift_image(rgb, m), dtype) for m in moves[1:]])
+            with torch.no_grad():
+                tokens = model.vision(copies.to(device)).cpu()
+            readings = [read_layout(rgb)] + [heads.read(t) for t in tokens]
+            return fuse(readings, moves, LABEL_PX / rgb.shape[1])
+        return read
+
     return PolicyModel(name=ckpt.name, layout="twin", lm=lm, tokenizer=tok,
                        actions=ActionTokenizer(action_vocab_size(tok)), stats=None,
                        num_image_tokens=model.cfg.num_image_tokens, encoder=encoder, ckpt_dir=ckpt,
@@ -128,6 +153,7 @@ def _load_twin(ckpt: Path, dtype, device, quantize) -> PolicyModel:
                        llm_dir=ckpt / "llm", proprio_dims=model.cfg.proprio_dims,
                        proprio_mean=model.cfg.proprio_mean,
                        read_layout=read_layout if heads is not None else None,
+                       read_shifted=read_shifted if heads is not None else None,
                        gripper_points=twin_gripper_points(ckpt), relate=relate,
                        stage=stage, position_only=twin_position_only(ckpt))
 
