@@ -43,10 +43,11 @@ def test_job_config_sets_the_evaluation_safety_and_own_ports(tmp_path):
                                            EvalSettings(checkpoint="tiny", settle_s=0.2,
                                                         stage_confirm_steps=3,
                                                         layout_memory_frames=0,
-                                                        hand_hold_steps=4),
+                                                        hand_hold_steps=4, heads_shift_px=5),
                                            tmp_path / "settled"))
     assert settled.policy.settle_s == 0.2 and settled.policy.stage_confirm_steps == 3
     assert settled.policy.layout_memory_frames == 0 and settled.policy.hand_hold_steps == 4
+    assert settled.policy.heads_shift_px == 5 and a.policy.heads_shift_px == 0
     # the base config's (configs/sim.yaml: the memory on, the hold off), unless overridden
     assert a.policy.stage_confirm_steps == 1 and a.policy.layout_memory_frames == 5
     assert a.policy.hand_hold_steps == 0

@@ -324,7 +324,7 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     cmd = [sys.executable, "-m", "sim_twin.record", "--suite", "twin-object", "--episodes", "1",
            "--workers", "1", "--out", str(out), "--no-progress", "--width", str(W), "--height",
            str(H), "--policy", str(SHIPPED_TWIN), "--policy-mode", "fast", "--expert-prob", "0.5",
-           "--stage-s", "3", "--seed", "7", "--policy-latency-s", "0.3"]
+           "--stage-s", "3", "--seed", "7", "--policy-latency-s", "0.3", "--heads-shift-px", "4"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
@@ -340,6 +340,7 @@ def test_policy_rollouts_are_recorded_with_the_experts_labels(tmp_path):
     assert meta["policy_mode"] == "fast" and meta["success"] is False and not meta["noise"]
     assert meta["length"] == 15  # 3 simulated seconds at 5 Hz: the steps, whatever the latency
     assert meta["policy_latency_s"] == 0.3 and meta["policy_settle_s"] == 0.0
+    assert meta["heads_shift_px"] == 4
     assert 0 < meta["policy_steps"] < 15 and meta["perturbed_steps"] == meta["policy_steps"]
     t = dataset.read_table(dataset.episode_paths(out)[0], ["action", "action.executed", "reasoning"])
     label, executed = np.array(t["action"]), np.array(t["action.executed"])
@@ -437,6 +438,8 @@ def test_bad_policy_options_name_the_option(tmp_path):
                           "--policy-latency-s 3.0"),
                          (["--policy", str(SHIPPED_TWIN), "--policy-settle-s", "-0.1"],
                           "--policy-settle-s -0.1"),
+                         (["--policy", str(SHIPPED_TWIN), "--heads-shift-px", "20"],
+                          "--heads-shift-px 20"),
                          (["--grasp-xy-m", "0.05"], "--grasp-xy-m 0.05")):
         done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
         assert done.returncode == 2 and words in done.stderr, done.stderr[-500:]

@@ -50,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="N",
                    help="policy.hand_hold_steps for every mode: a changed hand is kept for N "
                         "steps (0 or 1: off; default: the base config's)")
+    p.add_argument("--heads-shift-px", type=int, default=EvalSettings.heads_shift_px,
+                   metavar="PX",
+                   help="policy.heads_shift_px for every mode: the layout heads also read 8 "
+                        "copies of the frame shifted PX pixels, their places averaged (0: off; "
+                        "default: the base config's)")
     p.add_argument("--hand", choices=("policy", "move"), default=EvalSettings.hand,
                    help="policy.hand for every mode: `move` sets the action's hand as the "
                         "trace's MOVE names it (default: the base config's)")
@@ -90,7 +95,7 @@ def run(args) -> int:
                      settle_s=args.settle_s, stage_confirm_steps=args.stage_confirm_steps,
                      hand=args.hand, layout_memory_frames=args.layout_memory_frames,
                      hand_hold_steps=args.hand_hold_steps,
-                     logger=not args.no_logger)
+                     heads_shift_px=args.heads_shift_px, logger=not args.no_logger)
     modes = _list(args.modes, TABLE1_MODES)
     unknown = [m for m in modes if m not in SCHEDULERS]
     if unknown:

@@ -56,6 +56,7 @@ class EvalSettings:
     hand: str | None = None         # policy.hand for every mode (None: the base config's)
     layout_memory_frames: int | None = None  # policy.layout_memory_frames (None: the base's)
     hand_hold_steps: int | None = None  # policy.hand_hold_steps (None: the base config's)
+    heads_shift_px: int | None = None  # policy.heads_shift_px (None: the base config's)
     logger: bool = True             # record MCAP like a real run
     # The twin's depth stream (camera.depth). The twin policy reads color only; depth at 15 fps
     # costs the twin's renderer, the bus and the logger's compression CPU the policy would use.
@@ -172,6 +173,8 @@ def write_job_config(job: Job, s: EvalSettings, job_dir: Path) -> Path:
         cfg["policy"]["layout_memory_frames"] = s.layout_memory_frames
     if s.hand_hold_steps is not None:
         cfg["policy"]["hand_hold_steps"] = s.hand_hold_steps
+    if s.heads_shift_px is not None:
+        cfg["policy"]["heads_shift_px"] = s.heads_shift_px
     cfg.setdefault("safety", {}).update(max_action_ttl_s=s.action_ttl_s,
                                         stop_after_s=s.stop_after_s)
     cfg.setdefault("executor", {})["arm_on_start"] = True
