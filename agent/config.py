@@ -146,11 +146,12 @@ class PolicyConfig:
     # many steps in all, whatever the policy decodes, so the gripper finishes its motion before
     # the policy reads its opening again (agent/reasoner/handhold.py). 0 or 1: as decoded.
     hand_hold_steps: int = 0
-    # Reasoner, a checkpoint with layout heads: they also read eight copies of the frame shifted
-    # this many pixels each way (a 3 x 3 grid), and each object's centre and the gripper's pixel
-    # are the readings' mean: a head's error moves with where an object falls in its 32 px
-    # patch, and the mean halves the frames placing the target 4 px (~2 cm) off near the
-    # gripper (agent/reasoner/layoutshift.py). Costs eight more tower passes a step. 0: off.
+    # Reasoner, a checkpoint with layout heads: they also read four copies of the frame moved
+    # this many pixels diagonally, and each object's centre and the gripper's pixel are the
+    # readings' mean: a head's error moves with where an object falls in its 32 px patch, and
+    # the mean cuts the frames placing the target 4 px (~2 cm) off near the gripper from about
+    # half to under a third (agent/reasoner/layoutshift.py). Costs four more tower passes a
+    # step. 0: off.
     heads_shift_px: int = 0
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"

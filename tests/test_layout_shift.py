@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 
 from agent.reasoner.layouts import Layout
-from agent.reasoner.layoutshift import MAX_SHIFT_PX, MERGE_PX, fuse, grid_moves, shift_image
+from agent.reasoner.layoutshift import MAX_SHIFT_PX, MERGE_PX, fuse, shift_image, shift_moves
 
 
-def test_the_moves_are_the_frame_then_the_rest_of_a_3x3_grid():
-    assert grid_moves(0) == [(0, 0)]
-    moves = grid_moves(5)
-    assert moves[0] == (0, 0) and len(moves) == 9 and len(set(moves)) == 9
-    assert {abs(v) for m in moves for v in m} == {0, 5}
+def test_the_moves_are_the_frame_then_the_four_diagonals():
+    assert shift_moves(0) == [(0, 0)]
+    moves = shift_moves(5)
+    assert moves[0] == (0, 0) and len(moves) == 5 and len(set(moves)) == 5
+    assert all(abs(dx) == abs(dy) == 5 for dx, dy in moves[1:])
     for bad in (-1, MAX_SHIFT_PX + 1):
         with pytest.raises(ValueError, match="heads_shift_px"):
-            grid_moves(bad)
+            shift_moves(bad)
 
 
 def test_a_shifted_copy_moves_the_content_and_repeats_the_edge():
@@ -52,9 +52,9 @@ def _shifted(layout: Layout, move, scale, jitter=(0.0, 0.0)) -> Layout:
 def test_fuse_moves_each_readings_places_back_and_averages_them():
     scale = 256 / 224
     base = Layout((("a bowl", (100, 100, 140, 140)), ("a red cube", (60, 60, 70, 70))), (65, 40))
-    moves = grid_moves(4)
+    moves = shift_moves(4)
     # Every shifted reading places the cube 4 px right of where the frame's reading does, and the
-    # gripper 8 px lower: the mean moves them 4 * 8/9 and 8 * 8/9 px.
+    # gripper 8 px lower: the mean moves them 4 * 4/5 and 8 * 4/5 px.
     readings = [base] + [Layout(tuple((n, (b[0] + 4, b[1], b[2] + 4, b[3]) if n == "a red cube"
                                        else b) for n, b in _shifted(base, m, scale).objects),
                                 (lambda g: (g[0], g[1] + 8))(_shifted(base, m, scale).gripper_px))
@@ -63,9 +63,9 @@ def test_fuse_moves_each_readings_places_back_and_averages_them():
     assert [n for n, _ in out.objects] == ["a bowl", "a red cube"]
     bowl, cube = (b for _, b in out.objects)
     assert max(abs(a - b) for a, b in zip(bowl, (100, 100, 140, 140))) <= 1  # rounding alone
-    assert abs(cube[0] - (60 + 32 / 9)) <= 1 and cube[2] - cube[0] == 10  # the size kept
+    assert abs(cube[0] - (60 + 16 / 5)) <= 1 and cube[2] - cube[0] == 10  # the size kept
     assert abs(cube[1] - 60) <= 1 and cube[3] - cube[1] == 10
-    assert abs(out.gripper_px[1] - (40 + 64 / 9)) <= 1 and abs(out.gripper_px[0] - 65) <= 1
+    assert abs(out.gripper_px[1] - (40 + 32 / 5)) <= 1 and abs(out.gripper_px[0] - 65) <= 1
 
 
 def test_fuse_keeps_the_frames_objects_and_ignores_a_far_namesake():
@@ -123,10 +123,10 @@ def test_the_loader_reads_the_copies_in_one_more_tower_pass(tmp_path, monkeypatc
     passes.clear()
     shifted = load_policy(ckpt, heads_shift_px=6)
     lay = shifted.read_layout(rgb)
-    assert len(passes) == 9                             # the frame, then its eight copies
+    assert len(passes) == 5                             # the frame, then its four copies
     assert [n for n, _ in lay.objects] == [n for n, _ in plain.objects] and lay.gripper_px
     shifted.encoder(rgb)                                # the encoder reuses the frame's pass
-    assert len(passes) == 9
+    assert len(passes) == 5
     with pytest.raises(ValueError, match="heads_shift_px"):
         load_policy(src, heads_shift_px=6)              # no layout heads to read the copies
     with pytest.raises(ValueError, match="heads_shift_px"):

@@ -130,7 +130,7 @@ def add_policy_arguments(parser) -> None:
     parser.add_argument("--heads-shift-px", type=int, default=PolicySpec.heads_shift_px,
                         metavar="PX",
                         help="with --policy: the agent's policy.heads_shift_px (the layout heads "
-                             "read over 8 copies of the frame shifted PX pixels; 0: off)")
+                             "read over 4 copies of the frame moved PX pixels diagonally; 0: off)")
     parser.add_argument("--policy-latency-s", type=float, default=PolicySpec.latency_s,
                         metavar="S",
                         help="with --policy: each action is applied S simulated seconds after "

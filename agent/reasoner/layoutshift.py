@@ -4,9 +4,9 @@ A layout head places each object's centre and the gripper's pixel to a fraction 
 patch, and the error moves with where the object falls in its patch: on twin-v4's own rollouts
 it put the move-to target more than 4 px (about 2 cm) off its label, relative to the gripper, on
 about half of the frames near the gripper (docs/training.md, session 47). Reading the frame
-again shifted by a few pixels each way (a 3 x 3 grid, the frame itself in the middle) and
-averaging what the nine readings place puts that error in each object's patch to another use
-each time: the nine readings' mean is nearer the label than any one.
+again moved by a few pixels diagonally each way (four copies: up-left, up-right, down-left,
+down-right) and averaging what the five readings place puts that error to another use each
+time: their mean is nearer the label than any one (a 3 x 3 grid, eight copies, was no nearer).
 
 The frame's own reading decides which objects there are and their boxes' sizes; the shifted
 readings only move the centres: each of the frame's objects takes the mean of its own centre and
@@ -26,16 +26,16 @@ MAX_SHIFT_PX = 12    # policy.heads_shift_px's most (the training's shifts go to
 MERGE_PX = 10.0      # a shifted reading's centre further than this from the object's is another's
 
 
-def grid_moves(shift_px: int) -> list[tuple[int, int]]:
+def shift_moves(shift_px: int) -> list[tuple[int, int]]:
     """The content moves (dx, dy) in image pixels of the readings: (0, 0) first (the frame
-    itself), then the other eight of the 3 x 3 grid at +-`shift_px`; [(0, 0)] alone for 0."""
+    itself), then the four diagonal ones at +-`shift_px`; [(0, 0)] alone for 0."""
     if not 0 <= shift_px <= MAX_SHIFT_PX:
         raise ValueError(f"heads_shift_px {shift_px}: must be within 0..{MAX_SHIFT_PX} px "
                          "(0: the frame's own reading alone)")
     if shift_px == 0:
         return [(0, 0)]
     s = int(shift_px)
-    return [(0, 0)] + [(dx, dy) for dy in (-s, 0, s) for dx in (-s, 0, s) if dx or dy]
+    return [(0, 0)] + [(dx, dy) for dy in (-s, s) for dx in (-s, s)]
 
 
 def shift_image(rgb: np.ndarray, move: tuple[int, int]) -> np.ndarray:

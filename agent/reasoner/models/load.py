@@ -43,15 +43,15 @@ def load_policy(path: str | Path, dtype: str = "float32", device: str = "cpu",
     """The policy in directory `path`; `quantize`: "" | "int8" (CPU dynamic) | "bnb8" (GPU);
     `layout_heads`: a twin checkpoint's layout heads, where it has them, write VISIBLE OBJECTS
     and the gripper's first point (`PolicyModel.read_layout`); `heads_shift_px`: they read the
-    frame and eight copies shifted this many pixels, their places averaged (layoutshift.py;
+    frame and four copies moved this many pixels diagonally, their places averaged (layoutshift.py;
     0: the frame alone)."""
     offline()
     ckpt = Path(path)
     if not (ckpt / "config.json").is_file():
         raise FileNotFoundError(f"{ckpt}: no config.json; policy.model must be a checkpoint "
                                 "directory (HF layout), `twin` or `tiny`")
-    from ..layoutshift import grid_moves
-    moves = grid_moves(heads_shift_px)  # the range checked before the weights load
+    from ..layoutshift import shift_moves
+    moves = shift_moves(heads_shift_px)  # the range checked before the weights load
     loader = LOADERS[layout_of(ckpt)]
     policy = loader(ckpt, DTYPES[dtype], device, quantize)
     if not layout_heads:
