@@ -42,6 +42,7 @@ import numpy as np
 
 from agent.reasoner import ecot
 from agent.reasoner.actions import ActionStats, ActionTokenizer
+from agent.reasoner.layoutshift import shift_image
 from agent.reasoner.proprio import OBSERVATION_STATE_DIMS
 
 IGNORE = -100
@@ -498,13 +499,10 @@ def augment_image(img: np.ndarray, rng: np.random.Generator, shift_px: int,
     1 +- `brightness`; uint8 in, uint8 out."""
     out = img
     if shift_px:
-        h, w = img.shape[:2]
-        padded = np.pad(img, ((shift_px, shift_px), (shift_px, shift_px), (0, 0)), mode="edge")
-        if move is None:
+        if move is None:  # a crop's offset (dx, dy) of the padded image, as the content's move
             dy, dx = rng.integers(0, 2 * shift_px + 1, 2)
-        else:  # the crop's offset that moves the content by `move`
-            dx, dy = shift_px - int(move[0]), shift_px - int(move[1])
-        out = padded[dy:dy + h, dx:dx + w]
+            move = (shift_px - int(dx), shift_px - int(dy))
+        out = shift_image(img, move)  # the reasoner's own (policy.heads_shift_px)
     if brightness:
         factor = 1.0 + rng.uniform(-brightness, brightness)
         out = np.clip(out.astype(np.float32) * factor, 0, 255).astype(np.uint8)
