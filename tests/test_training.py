@@ -1052,6 +1052,18 @@ def test_vision_only_trains_the_tower_alone_and_freeze_vision_keeps_it(tiny_data
     moved = LayoutHeads.load(tmp_path / "f" / "export").heads.state_dict()
     start = heads.heads.state_dict()
     assert moved.keys() == start.keys() and any(not torch.equal(moved[k], start[k]) for k in start)
+    # --vision-only from a checkpoint with heads, the tower trained on too: its heads start from
+    # that checkpoint's (fresh ones would pull the trained tower about), and the export has the
+    # run's own (no frozen tower's to keep)
+    tok = PreTrainedTokenizerFast.from_pretrained(tmp_path / "dec" / "tokenizer")
+    on = Trainer(TrainConfig(data=str(tiny_data), out=str(tmp_path / "k"), hidden=64, layers=1,
+                             threads=1, val_episodes=1, vision_only=True,
+                             init_from=str(tmp_path / "vis" / "export"),
+                             **aux), episodes, stats, tok)
+    assert {"vision", "box head", "points head", "extent head"} <= set(on.init_parts)
+    assert on.heads_from is None and "layout heads" not in on.init_parts
+    for part in ("box", "points", "extent"):
+        assert torch.equal(getattr(on.aux, part).weight, getattr(heads.heads, part).weight)
     _refused(capsys, _args(tiny_data, tmp_path / "g", steps=1, freeze_vision=True,
                            box_weight=0.5), "fixed tower")
     # a tower that --init-from cannot give (another stem, or no checkpoint) would be frozen

@@ -380,12 +380,14 @@ class Trainer:
             self.model.image_pos.data.copy_(src.image_pos.data)
             self.init_parts.append("image_pos")
         from agent.reasoner.models.heads import HEADS_FILE
-        if self.cfg.freeze_vision and "vision" in self.init_parts and \
-                (Path(ckpt_dir) / HEADS_FILE).is_file():
+        has_heads = "vision" in self.init_parts and (Path(ckpt_dir) / HEADS_FILE).is_file()
+        if self.cfg.freeze_vision and has_heads:
             self.heads_from = Path(ckpt_dir)  # the tower does not change: its heads still read it
             self.init_parts.append("layout heads")
-            if self.aux is not None:  # the heads alone on the fixed tower: they start from these
-                self._aux_from_heads(Path(ckpt_dir))
+        if has_heads and self.aux is not None:
+            # The heads alone on the fixed tower, or the tower trained on with its heads (fresh
+            # heads would pull a trained tower about while they learn): they start from these.
+            self._aux_from_heads(Path(ckpt_dir))
 
     def _aux_from_heads(self, ckpt_dir: Path) -> None:
         """The auxiliary heads that a checkpoint's layout heads have (same classes and shape)
