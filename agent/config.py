@@ -150,8 +150,8 @@ class PolicyConfig:
     # this many pixels diagonally, and each object's centre and the gripper's pixel are the
     # readings' mean: a head's error moves with where an object falls in its 32 px patch, and
     # the mean cuts the frames placing the target 4 px (~2 cm) off near the gripper from about
-    # half to under a third (agent/reasoner/layoutshift.py). Costs four more tower passes a
-    # step. 0: off.
+    # half to under a third (agent/reasoner/layoutshift.py), but twin-v4 solved no more layouts
+    # with it (docs/training.md, "Session 47"). Costs four more tower passes a step. 0: off.
     heads_shift_px: int = 0
     # Reasoner: the checkpoint directory (HF layout), or `twin` / `tiny` for the shipped ones.
     model: str = "twin"

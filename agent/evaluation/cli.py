@@ -53,8 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heads-shift-px", type=int, default=EvalSettings.heads_shift_px,
                    metavar="PX",
                    help="policy.heads_shift_px for every mode: the layout heads also read 4 "
-                        "copies of the frame moved PX pixels diagonally, their places averaged (0: off; "
-                        "default: the base config's)")
+                        "copies of the frame moved PX pixels diagonally, their places averaged "
+                        "(0: off; default: the base config's)")
     p.add_argument("--hand", choices=("policy", "move"), default=EvalSettings.hand,
                    help="policy.hand for every mode: `move` sets the action's hand as the "
                         "trace's MOVE names it (default: the base config's)")

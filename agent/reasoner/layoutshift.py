@@ -3,10 +3,12 @@
 A layout head places each object's centre and the gripper's pixel to a fraction of its 32 px
 patch, and the error moves with where the object falls in its patch: on twin-v4's own rollouts
 it put the move-to target more than 4 px (about 2 cm) off its label, relative to the gripper, on
-about half of the frames near the gripper (docs/training.md, session 47). Reading the frame
-again moved by a few pixels diagonally each way (four copies: up-left, up-right, down-left,
-down-right) and averaging what the five readings place puts that error to another use each
-time: their mean is nearer the label than any one (a 3 x 3 grid, eight copies, was no nearer).
+about half of the frames near the gripper (docs/training.md, session 47). Read again on copies
+of the frame moved a few pixels diagonally (up-left, up-right, down-left, down-right), each
+object falls elsewhere in its patch, and the five readings' mean is nearer the label: 31 % of
+those frames off by more than 4 px at 5 px (a 3 x 3 grid's eight copies: 29 %). It solved no
+more layouts in the in-process loop, though: on a new layout most of the error is the same in
+every reading (the same session), so it is off by default.
 
 The frame's own reading decides which objects there are and their boxes' sizes; the shifted
 readings only move the centres: each of the frame's objects takes the mean of its own centre and

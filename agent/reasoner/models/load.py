@@ -15,8 +15,8 @@ import torch
 
 from .. import ecot
 from ..actions import ActionTokenizer, load_stats
-from ..tokenizer import tag_token_ids
 from ..layouts import LABEL_PX
+from ..tokenizer import tag_token_ids
 from .base import PolicyModel, wrap_embeddings
 
 DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16,
