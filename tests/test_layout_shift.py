@@ -131,3 +131,8 @@ def test_the_loader_reads_the_copies_in_one_more_tower_pass(tmp_path, monkeypatc
         load_policy(src, heads_shift_px=6)              # no layout heads to read the copies
     with pytest.raises(ValueError, match="heads_shift_px"):
         load_policy(ckpt, layout_heads=False, heads_shift_px=6)
+
+
+def test_the_fusion_is_torch_free():
+    from torchfree import torch_free_error
+    assert torch_free_error("agent.reasoner.layoutshift") == ""

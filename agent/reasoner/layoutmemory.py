@@ -22,18 +22,14 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from .layouts import Layout
+from .layouts import Layout, box_centre
 
 MAX_MEMORY_FRAMES = 20
 KEEP_FRAMES = 100   # a kept object's frames at most (20 s at 5 Hz): longer than a grasp's
 
 
-def _centre(box) -> tuple[float, float]:
-    return (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
-
-
 def _dist(a, b) -> float:
-    (ax, ay), (bx, by) = _centre(a), _centre(b)
+    (ax, ay), (bx, by) = box_centre(a), box_centre(b)
     return math.hypot(ax - bx, ay - by)
 
 

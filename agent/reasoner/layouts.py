@@ -6,7 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 LABEL_PX = 256       # the traces' pixel frame
+
+
+def box_centre(box) -> np.ndarray:
+    """A box's (x1, y1, x2, y2) centre (x, y), floats."""
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2], float)
 
 
 @dataclass(frozen=True)

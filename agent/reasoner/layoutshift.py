@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .layouts import LABEL_PX, Layout
+from .layouts import LABEL_PX, Layout, box_centre
 
 MAX_SHIFT_PX = 12    # policy.heads_shift_px's most (the training's shifts go to 8 px; ~a third
                      # of a 32 px patch)
@@ -53,10 +53,6 @@ def shift_image(rgb: np.ndarray, move: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(padded[p - dy:p - dy + h, p - dx:p - dx + w])
 
 
-def _centre(box) -> np.ndarray:
-    return np.array([(box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0])
-
-
 def fuse(layouts: list[Layout], moves: list[tuple[int, int]], label_per_image_px: float) -> Layout:
     """One `Layout` from the readings of the shifted copies (`layouts[i]` read from the copy
     moved by `moves[i]` image pixels; `layouts[0]` the frame itself, `moves[0]` = (0, 0)).
@@ -67,10 +63,10 @@ def fuse(layouts: list[Layout], moves: list[tuple[int, int]], label_per_image_px
     base = layouts[0]
     objects = []
     for name, box in base.objects:
-        c0 = _centre(box)
+        c0 = box_centre(box)
         found = [c0]
         for lay, off in zip(layouts[1:], offsets[1:]):
-            near = [_centre(b) - off for n, b in lay.objects if n == name]
+            near = [box_centre(b) - off for n, b in lay.objects if n == name]
             if near:
                 best = min(near, key=lambda c: float(np.hypot(*(c - c0))))
                 if np.hypot(*(best - c0)) < MERGE_PX:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from .. import ecot
+from ..layouts import box_centre
 from .fitted import FittedHead
 
 RELATION_FILE = "relation.safetensors"
@@ -64,10 +65,6 @@ def _named(objects, name: str) -> list:
     return [b for n, b in objects if n in (name, "a " + name, "an " + name)]
 
 
-def _centre(box) -> np.ndarray:
-    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2], float)
-
-
 def find_box(objects, name: str, gripper_px) -> tuple[int, int, int, int] | None:
     """The box of `name` in VISIBLE OBJECTS' (name, box) pairs; of two, the nearer the
     gripper's point."""
@@ -75,7 +72,7 @@ def find_box(objects, name: str, gripper_px) -> tuple[int, int, int, int] | None
     if not boxes:
         return None
     g = np.asarray(gripper_px, float)
-    return min(boxes, key=lambda b: float(np.abs(_centre(b) - g).sum()))
+    return min(boxes, key=lambda b: float(np.abs(box_centre(b) - g).sum()))
 
 
 # The twin-spatial suite's phrases (sim_twin/suites.py `SPATIAL`) pick one of two same-named
@@ -109,7 +106,7 @@ def fit_image_axes(gripper_px, tcp_xyz_m) -> np.ndarray | None:
 def table_xy(box, image_from_tcp: np.ndarray) -> np.ndarray:
     """The table position (m, up to an offset common to all objects at one height) of `box`'s
     centre, through `fit_image_axes`' fit."""
-    return np.linalg.solve(np.asarray(image_from_tcp, float)[:, :2], _centre(box))
+    return np.linalg.solve(np.asarray(image_from_tcp, float)[:, :2], box_centre(box))
 
 
 def pick_box(objects, name: str, gripper_px,
